@@ -1,0 +1,196 @@
+"""Building a combined model from a corpus: Procrustes, three PCAs, equation (1).
+
+Two passes over the corpus: the first reads only landmarks (the shape model and
+the reference shape need nothing else), the second decodes video clip by clip
+and shape-normalises each frame straight into one preallocated float32 matrix,
+so memory is the appearance matrix and one decoded clip, never the raw video.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from facecast.codec.model import Model
+from facecast.codec.pca import PCA, modes_for, pca
+from facecast.codec.procrustes import generalised_procrustes
+from facecast.codec.warp import ReferenceFrame, make_reference_frame, sample_frame, triangulate
+from facecast.corpus import Corpus, FrameReport, iter_labelled_frames, read_landmarks
+from facecast.errors import ModelError
+from facecast.plugins.reference import check_params, reference_shapes
+from facecast.progress import track
+
+# Border, in pixels, around the reference shape inside its texture: room for the
+# renderer's ring of edge copies.
+REFERENCE_MARGIN = 4
+
+
+@dataclass(frozen=True)
+class TrainingShapes:
+    """Landmarks of the usable training frames, and where they came from."""
+
+    shapes: np.ndarray              # (n, p, 2) image coordinates
+    frames: list[tuple[str, int]]   # (clip, frame) of each row
+    report: FrameReport
+
+
+def collect_shapes(corpus: Corpus, progress: bool = True) -> TrainingShapes:
+    """Pass 1: the finite landmark rows of every clip; NaN rows are skipped and counted."""
+    report = FrameReport()
+    shapes, frames = [], []
+    n_points = None
+    for clip in track(corpus.clips, "reading landmarks", enabled=progress):
+        lm = read_landmarks(clip)
+        if n_points is None:
+            n_points = lm.shape[1]
+        elif lm.shape[1] != n_points:
+            raise ModelError(f"{clip.landmarks}: {lm.shape[1]} points, earlier clips have {n_points}")
+        ok = np.all(np.isfinite(lm), axis=(1, 2))
+        for i in np.flatnonzero(~ok):
+            report.skipped.append((clip.name, int(i)))
+        report.frames_skipped += int((~ok).sum())
+        report.frames_used += int(ok.sum())
+        shapes.append(lm[ok].astype(np.float64))
+        frames.extend((clip.name, int(i)) for i in np.flatnonzero(ok))
+    if not frames or len(frames) < 3:
+        raise ModelError(f"{corpus.root}: fewer than 3 frames with landmarks; cannot build a model")
+    return TrainingShapes(np.concatenate(shapes), frames, report)
+
+
+def hull_area(points: np.ndarray) -> float:
+    return float(cv2.contourArea(cv2.convexHull(points.astype(np.float32))))
+
+
+def place_reference(shape: np.ndarray, area: float) -> np.ndarray:
+    """Scale ``shape`` so its convex hull covers ``area`` pixels, and move it into the first quadrant."""
+    scaled = shape * np.sqrt(area / hull_area(shape))
+    return scaled - scaled.min(axis=0) + REFERENCE_MARGIN
+
+
+def make_reference(mean_shape: np.ndarray, name: str, params: Mapping[str, float] | None,
+                   area: float) -> tuple[ReferenceFrame, dict[str, float]]:
+    """The reference frame from plugin ``name``, triangulated on the mean shape.
+
+    The triangles come from the mean shape whatever the plugin, so every
+    reference shares one mesh topology, and all are scaled to the same hull area:
+    plugins compare at an equal number of model pixels.
+    """
+    plugin = reference_shapes.get(name)
+    merged = check_params(plugin, params)
+    triangles = triangulate(mean_shape)
+    shape = np.asarray(plugin.make(mean_shape, **merged), dtype=np.float64)
+    if shape.shape != mean_shape.shape or not np.all(np.isfinite(shape)):
+        raise ModelError(f"reference {name!r}: returned {shape.shape}, expected {mean_shape.shape}")
+    return make_reference_frame(place_reference(shape, area), triangles), merged
+
+
+def sample_appearance(corpus: Corpus, ref: ReferenceFrame, training: TrainingShapes,
+                      progress: bool = True) -> np.ndarray:
+    """Pass 2: every training frame shape-normalised, (n, 3N) float32."""
+    n = len(training.frames)
+    data = np.empty((n, 3 * ref.n_pixels), dtype=np.float32)
+    row = 0
+    for clip, index, image, landmarks in iter_labelled_frames(
+            corpus, progress=progress, frames=training.frames):
+        if row >= n or (clip, index) != training.frames[row]:
+            raise ModelError(f"{corpus.root}: frame {clip}:{index} was not in the landmark pass")
+        data[row] = sample_frame(ref, image, landmarks).ravel()
+        row += 1
+    if row != n:
+        raise ModelError(f"{corpus.root}: decoded {row} frames, the landmarks promised {n}")
+    return data
+
+
+def combined_pca(b_s: np.ndarray, b_a: np.ndarray, shape_weight: float,
+                 variance: float | None, count: int | None) -> tuple[np.ndarray, np.ndarray, float]:
+    """Q (t_s + t_a, t), its variances, and the total: PCA of [W_s b_s, b_a] (mean zero)."""
+    b = np.concatenate([shape_weight * b_s, b_a.astype(np.float64)], axis=1)
+    cov = b.T @ b / max(len(b) - 1, 1)
+    vals, vecs = np.linalg.eigh(cov)
+    vals, vecs = np.maximum(vals[::-1], 0.0), vecs[:, ::-1]
+    total = float(np.trace(cov))
+    k = modes_for(vals, total, variance, count)
+    # Fix each eigenvector's sign (largest entry positive) so builds are reproducible.
+    signs = np.sign(vecs[np.abs(vecs).argmax(axis=0), np.arange(vecs.shape[1])])
+    vecs = vecs * np.where(signs == 0, 1.0, signs)
+    return np.ascontiguousarray(vecs[:, :k]), vals[:k], total
+
+
+def shape_weight_of(shape: PCA, appearance: PCA) -> float:
+    """Cootes' W_s = r I, r^2 = total appearance variance / total shape variance."""
+    return float(np.sqrt(appearance.variances.sum() / shape.variances.sum()))
+
+
+def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None,
+                reference: str = "mean", reference_params: Mapping[str, float] | None = None,
+                sub_variance: float | None = None, pca_method: str = "auto",
+                progress: bool = True) -> tuple[Model, FrameReport]:
+    """Build the combined model of ``corpus``.
+
+    Parameters
+    ----------
+    variance : fraction of the combined variance kept (the paper's choice of t).
+    count : keep exactly this many combined modes instead (overrides ``variance``).
+    reference, reference_params : the reference-shape plugin and its parameters.
+    sub_variance : fraction kept by the shape and the appearance PCAs before the
+        combined PCA; default ``variance``, the classic choice (one fraction for
+        all three PCAs). A higher value lets the combined truncation alone set
+        the quality, at the cost of a slower build and more parameters.
+    pca_method : "auto", "gram" or "randomized" for the appearance PCA.
+    """
+    if sub_variance is None:
+        sub_variance = variance
+    training = collect_shapes(corpus, progress)
+    mean, aligned, _ = generalised_procrustes(training.shapes)
+    n, p, _ = aligned.shape
+    shape_pca = pca(aligned.reshape(n, 2 * p), sub_variance, method="exact")
+    area = float(np.mean([hull_area(s) for s in training.shapes[:: max(1, n // 500)]]))
+    ref, params = make_reference(mean, reference, reference_params, area)
+    data = sample_appearance(corpus, ref, training, progress)
+    app_pca = pca(data, sub_variance, method=pca_method)
+    # b_a in blocks, to avoid a second (n, 3N) temporary
+    b_a = np.empty((n, app_pca.components.shape[1]), dtype=np.float64)
+    mean32 = app_pca.mean.astype(np.float32)
+    for start in range(0, n, 2048):
+        block = data[start:start + 2048] - mean32
+        b_a[start:start + 2048] = block @ app_pca.components
+    del data
+    b_s = (aligned.reshape(n, 2 * p) - shape_pca.mean) @ shape_pca.components
+    w_s = shape_weight_of(shape_pca, app_pca)
+    q, q_var, q_total = combined_pca(b_s, b_a, w_s, variance, count)
+    meta = {
+        "format": "facecast-model",
+        "n_train": n,
+        "frames_skipped": training.report.frames_skipped,
+        "clips": [c.name for c in corpus.clips],
+        "corpus": str(corpus.root),
+        "variance": float(variance),
+        "count": count,
+        "sub_variance": float(sub_variance),
+        "reference": {"name": reference, "params": params},
+        "shape_variance_total": float(shape_pca.total_variance),
+        "appearance_variance_total": float(app_pca.total_variance),
+        "combined_variance_total": q_total,
+        "combined_explained": float(q_var.sum() / q_total),
+        "pca_method": pca_method,
+        "segments": "whole",
+    }
+    # Shape modes are fitted to aligned shapes whose mean is the Procrustes mean
+    # up to float error; the model uses the PCA mean, so b_s = 0 is the mean shape.
+    model = Model(
+        mean_shape=shape_pca.mean.reshape(p, 2),
+        shape_modes=shape_pca.components,
+        shape_variances=shape_pca.variances,
+        reference=ref,
+        appearance_mean=app_pca.mean.astype(np.float32),
+        appearance_modes=app_pca.components.astype(np.float32),
+        appearance_variances=app_pca.variances,
+        shape_weight=w_s,
+        combined_modes=q,
+        combined_variances=q_var,
+        meta=meta,
+    )
+    return model, training.report

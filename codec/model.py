@@ -1,0 +1,239 @@
+"""The combined shape-and-appearance model of a talker, and its three operations.
+
+A frame is described by a pose (a similarity, see ``procrustes``) and one
+vector ``c`` of combined weights. Equation (2) of the design paper::
+
+    x = x_mean + P_s W_s^-1 Q_s c        (shape, in the model frame)
+    a = a_mean + P_a Q_a c               (shape-free RGB appearance)
+
+(the paper writes ``W_s`` for the scaling *into* the combined space; undoing it
+on the way back is ``W_s^-1``). ``W_s = r I`` with ``r^2`` the ratio of total
+appearance variance to total shape variance, Cootes' classic choice: it makes a
+unit move in any shape weight cost as much as the same move in pixel values.
+
+* ``project(model, frame, landmarks) -> (pose, c)``
+* ``instance(model, pose, c) -> (landmarks, appearance)``
+* ``render(model, pose, c, background) -> frame`` (the decoder's hot path; the
+  per-model constants live in a cached ``Renderer``)
+
+References
+----------
+Cootes, Edwards and Taylor, "Active appearance models", IEEE PAMI 23(6), 2001.
+Theobald, Bangham, Matthews and Cawley, "Visual speech synthesis using
+statistical models of shape and appearance", AVSP 2001 (the design paper).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from facecast.codec.procrustes import align_similarity, apply_pose, invert_pose
+from facecast.codec.warp import ReferenceFrame, rasterise, sample_frame, triangle_affines
+from facecast.errors import ModelError
+
+
+@dataclass(frozen=True, eq=False)
+class Model:
+    """A combined model. Arrays are read-only; build with ``build.build_model``."""
+
+    mean_shape: np.ndarray             # (p, 2), model frame: centred, unit norm
+    shape_modes: np.ndarray            # (2p, t_s), orthonormal, rows (x0, y0, x1, y1, ...)
+    shape_variances: np.ndarray        # (t_s,)
+    reference: ReferenceFrame          # reference shape in pixels, triangles, mask pixels
+    appearance_mean: np.ndarray        # (3N,) float32, pixel-major RGB (r0, g0, b0, r1, ...)
+    appearance_modes: np.ndarray       # (3N, t_a) float32, orthonormal
+    appearance_variances: np.ndarray   # (t_a,)
+    shape_weight: float                # r in W_s = r I
+    combined_modes: np.ndarray         # (t_s + t_a, t) = [Q_s; Q_a], orthonormal
+    combined_variances: np.ndarray     # (t,)
+    meta: dict[str, Any] = field(default_factory=dict)
+    model_id: str = ""
+
+    @property
+    def n_landmarks(self) -> int:
+        return len(self.mean_shape)
+
+    @property
+    def t_shape(self) -> int:
+        return self.shape_modes.shape[1]
+
+    @property
+    def t_appearance(self) -> int:
+        return self.appearance_modes.shape[1]
+
+    @property
+    def t_combined(self) -> int:
+        return self.combined_modes.shape[1]
+
+    @functools.cached_property
+    def renderer(self) -> "Renderer":
+        return Renderer(self)
+
+
+def check_c(model: Model, c: np.ndarray) -> np.ndarray:
+    """``c`` as a float vector of the model's length; a shorter one is zero-padded."""
+    c = np.asarray(c, dtype=np.float64).ravel()
+    if len(c) > model.t_combined:
+        raise ModelError(f"c: has {len(c)} weights, the model has {model.t_combined}")
+    if len(c) < model.t_combined:
+        c = np.concatenate([c, np.zeros(model.t_combined - len(c))])
+    return c
+
+
+def check_landmarks(model: Model, landmarks: np.ndarray) -> np.ndarray:
+    lm = np.asarray(landmarks, dtype=np.float64)
+    if lm.shape != (model.n_landmarks, 2):
+        raise ModelError(f"landmarks: expected ({model.n_landmarks}, 2), got {lm.shape}")
+    if not np.all(np.isfinite(lm)):
+        raise ModelError("landmarks: contain NaN or infinity")
+    return lm
+
+
+def shape_params(model: Model, landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pose, b_s): the similarity from the model frame to the image, and the shape weights."""
+    lm = check_landmarks(model, landmarks)
+    to_model = align_similarity(lm, model.mean_shape)
+    aligned = apply_pose(to_model, lm)
+    b_s = model.shape_modes.T @ (aligned - model.mean_shape).ravel()
+    return invert_pose(to_model), b_s
+
+
+def appearance_params(model: Model, image: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
+    """b_a: the appearance weights of ``image`` sampled at ``landmarks``."""
+    g = sample_frame(model.reference, image, landmarks).ravel()
+    return model.appearance_modes.T @ (g - model.appearance_mean)
+
+
+def combine(model: Model, b_s: np.ndarray, b_a: np.ndarray) -> np.ndarray:
+    """c = Q^T [W_s b_s; b_a]."""
+    b = np.concatenate([model.shape_weight * b_s, b_a.astype(np.float64)])
+    return model.combined_modes.T @ b
+
+
+def project(model: Model, frame: np.ndarray, landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pose, c) of a frame whose face has the given landmarks."""
+    pose, b_s = shape_params(model, landmarks)
+    b_a = appearance_params(model, frame, landmarks)
+    return pose, combine(model, b_s, b_a)
+
+
+def instance(model: Model, pose: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(landmarks (p, 2) in the image, shape-free appearance (N, 3) float32) by equation (2)."""
+    r = model.renderer
+    c = check_c(model, c)
+    return r.landmarks(pose, c), r.appearance(c).reshape(-1, 3)
+
+
+def render(model: Model, pose: np.ndarray, c: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """A copy of ``background`` (h, w, 3) uint8 with the face of (pose, c) composited in."""
+    return model.renderer.render(pose, check_c(model, c), background)
+
+
+class Renderer:
+    """Per-model constants of the decoder's hot path, computed once.
+
+    Equation (2) is folded into two matrices, ``P_s W_s^-1 Q_s`` and ``P_a Q_a``,
+    so a frame costs two matrix-vector products; the appearance is scattered
+    into a reference texture padded by a ring of copies of its edge pixels (so
+    bilinear sampling at the face border never reads black), and each image
+    pixel inside the face is mapped into that texture by its triangle's affine.
+    """
+
+    def __init__(self, model: Model):
+        ts = model.t_shape
+        q = model.combined_modes
+        self.triangles = model.reference.triangles
+        self.ref_points = model.reference.points
+        self.shape_mean = model.mean_shape.ravel()
+        self.shape_basis = model.shape_modes @ (q[:ts] / model.shape_weight)   # (2p, t)
+        app_basis = (model.appearance_modes.astype(np.float64) @ q[ts:]).astype(np.float32)
+        h, w = model.reference.size
+        dst, src = _texture_fill(model.reference)
+        order = np.argsort(dst)           # write the texture in memory order
+        self.dst_index, self.src_index = dst[order], src[order]
+        # Rows of the folded basis arranged in texture order, ring copies
+        # included, so equation (2) writes the texture with one sequential scatter.
+        rows = (3 * self.src_index[:, None] + np.arange(3)).ravel()
+        self.tex_mean = np.asarray(model.appearance_mean, np.float32)[rows]
+        self.tex_basis = np.ascontiguousarray(app_basis[rows])
+        self.app_mean = np.asarray(model.appearance_mean, dtype=np.float32)
+        self.app_basis = app_basis
+        self.tex_rows = (3 * self.dst_index[:, None] + np.arange(3)).ravel()
+        self._tex = np.zeros((h, w, 3), dtype=np.uint8)
+        self.n_triangles = len(self.triangles)
+
+    def landmarks(self, pose: np.ndarray, c: np.ndarray) -> np.ndarray:
+        shape = (self.shape_mean + self.shape_basis @ c).reshape(-1, 2)
+        return apply_pose(np.asarray(pose, dtype=np.float64), shape)
+
+    def appearance(self, c: np.ndarray) -> np.ndarray:
+        return self.app_mean + self.app_basis @ c.astype(np.float32)
+
+    def texture(self, c: np.ndarray) -> np.ndarray:
+        """The reference texture (h, w, 3) uint8 of ``c``, edge ring filled."""
+        g = self.tex_basis @ c.astype(np.float32)
+        g += self.tex_mean
+        np.clip(g, 0.0, 255.0, out=g)
+        g += 0.5
+        self._tex.reshape(-1)[self.tex_rows] = g.astype(np.uint8)
+        return self._tex
+
+    def render(self, pose: np.ndarray, c: np.ndarray, background: np.ndarray) -> np.ndarray:
+        out = np.array(background, dtype=np.uint8, copy=True)
+        lm = self.landmarks(pose, c)
+        h, w = out.shape[:2]
+        x0, y0 = np.floor(lm.min(axis=0)).astype(int)
+        x1, y1 = np.ceil(lm.max(axis=0)).astype(int) + 1
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        if x1 <= x0 or y1 <= y0:
+            return out                                   # the face is off the frame
+        index = rasterise(lm, self.triangles, (y1 - y0, x1 - x0), (x0, y0))
+        affines = triangle_affines(lm, self.ref_points, self.triangles)
+        # Outside pixels get an all-zero affine row that maps them to (-1, -1):
+        # remap's constant border gives 0 there, and the mask drops them.
+        table = np.zeros((6, self.n_triangles + 1), dtype=np.float32)
+        table[:, :-1] = affines.reshape(-1, 6).T
+        table[2, -1] = table[5, -1] = -1.0
+        a = table[:, index]                              # index -1 selects the last column
+        xs = np.arange(x0, x1, dtype=np.float32)[None, :]
+        ys = np.arange(y0, y1, dtype=np.float32)[:, None]
+        mapx = a[0] * xs
+        mapx += a[1] * ys
+        mapx += a[2]
+        mapy = a[3] * xs
+        mapy += a[4] * ys
+        mapy += a[5]
+        face = cv2.remap(self.texture(c), mapx, mapy, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT)
+        np.copyto(out[y0:y1, x0:x1], face, where=(index >= 0)[..., None])
+        return out
+
+
+def _texture_fill(ref: ReferenceFrame, ring: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Flat texture indices to write, and which model pixel each takes its value from.
+
+    The mask pixels write themselves; a ``ring`` of pixels around the mask copies
+    the nearest mask pixel, found once with a distance transform.
+    """
+    h, w = ref.size
+    xs, ys = ref.pixels[:, 0], ref.pixels[:, 1]
+    mask = np.zeros((h, w), dtype=np.uint8)
+    mask[ys, xs] = 1
+    owner = np.full((h, w), -1, dtype=np.int64)
+    owner[ys, xs] = np.arange(ref.n_pixels)
+    _, labels = cv2.distanceTransformWithLabels(1 - mask, cv2.DIST_L2, 5,
+                                                labelType=cv2.DIST_LABEL_PIXEL)
+    # labels number the zero pixels of (1 - mask), i.e. the mask pixels, in scan order
+    label_to_pixel = np.zeros(labels.max() + 1, dtype=np.int64)
+    scan = np.flatnonzero(mask.ravel())
+    label_to_pixel[labels.ravel()[scan]] = owner.ravel()[scan]
+    grown = cv2.dilate(mask, np.ones((2 * ring + 1, 2 * ring + 1), np.uint8))
+    ring_flat = np.flatnonzero((grown > 0) & (mask == 0))
+    dst = np.concatenate([ys * w + xs, ring_flat])
+    src = np.concatenate([np.arange(ref.n_pixels), label_to_pixel[labels.ravel()[ring_flat]]])
+    return dst.astype(np.int64), src.astype(np.int64)

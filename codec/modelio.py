@@ -1,0 +1,137 @@
+"""Saving and loading a ``Model`` through the model file container (spec/model.md)."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from facecast.codec.model import Model
+from facecast.codec.modelfile import read_model_file, write_model_file
+from facecast.codec.warp import make_reference_frame
+from facecast.errors import ModelFileError
+
+FORMAT = "facecast-model"
+CONTENT_VERSION = 1
+
+# name -> (dtype, ndim): what a reader requires of a model file.
+ARRAYS = {
+    "mean_shape": ("<f8", 2),
+    "shape_modes": ("<f8", 2),
+    "shape_variances": ("<f8", 1),
+    "reference_points": ("<f8", 2),
+    "triangles": ("<i4", 2),
+    "pixels": ("<i4", 2),
+    "pixel_triangles": ("<i4", 1),
+    "appearance_mean": ("<f4", 1),
+    "appearance_modes": ("<f4", 2),
+    "appearance_variances": ("<f8", 1),
+    "combined_modes": ("<f8", 2),
+    "combined_variances": ("<f8", 1),
+}
+
+
+def save_model(model: Model, path: str | os.PathLike) -> str:
+    """Write ``model`` to ``path``; returns the model id (the content hash)."""
+    meta = dict(model.meta)
+    meta.update(format=FORMAT, content_version=CONTENT_VERSION,
+                shape_weight=float(model.shape_weight))
+    arrays = {
+        "mean_shape": model.mean_shape.astype("<f8"),
+        "shape_modes": model.shape_modes.astype("<f8"),
+        "shape_variances": model.shape_variances.astype("<f8"),
+        "reference_points": model.reference.points.astype("<f8"),
+        "triangles": model.reference.triangles.astype("<i4"),
+        "pixels": model.reference.pixels.astype("<i4"),
+        "pixel_triangles": model.reference.tri_index.astype("<i4"),
+        "appearance_mean": model.appearance_mean.astype("<f4"),
+        "appearance_modes": model.appearance_modes.astype("<f4"),
+        "appearance_variances": model.appearance_variances.astype("<f8"),
+        "combined_modes": model.combined_modes.astype("<f8"),
+        "combined_variances": model.combined_variances.astype("<f8"),
+    }
+    return write_model_file(path, meta, arrays)
+
+
+def _check(cond: bool, path, what: str) -> None:
+    if not cond:
+        raise ModelFileError(f"{path}: not a consistent facecast model: {what}")
+
+
+def load_model(path: str | os.PathLike) -> Model:
+    """Read a model file, checking the hash, every array's dtype and the shapes that must agree."""
+    meta, a, model_id = read_model_file(path, expect=ARRAYS)
+    _check(meta.get("format") == FORMAT, path, f"meta 'format' is {meta.get('format')!r}")
+    version = meta.get("content_version")
+    _check(version == CONTENT_VERSION, path,
+           f"content version {version!r}, this facecast reads {CONTENT_VERSION}")
+    w_s = meta.get("shape_weight")
+    _check(isinstance(w_s, float) and w_s > 0 and np.isfinite(w_s), path, "meta 'shape_weight'")
+    p = a["mean_shape"].shape[0]
+    _check(a["mean_shape"].shape == (p, 2) and p >= 3, path, "mean_shape must be (p, 2)")
+    ts = a["shape_modes"].shape[1]
+    _check(a["shape_modes"].shape[0] == 2 * p, path, "shape_modes rows != 2 * landmarks")
+    _check(a["shape_variances"].shape == (ts,), path, "shape_variances length != shape modes")
+    _check(a["reference_points"].shape == (p, 2), path, "reference_points must be (p, 2)")
+    tri, pixels = a["triangles"], a["pixels"]
+    _check(tri.ndim == 2 and tri.shape[1] == 3 and len(tri) > 0, path, "triangles must be (T, 3)")
+    _check(bool(np.all((tri >= 0) & (tri < p))), path, "a triangle names a landmark that does not exist")
+    n = len(pixels)
+    _check(pixels.shape == (n, 2) and n > 0 and bool(np.all(pixels >= 0)), path, "pixels must be (N, 2), >= 0")
+    owner = a["pixel_triangles"]
+    _check(owner.shape == (n,) and bool(np.all((owner >= 0) & (owner < len(tri)))), path,
+           "pixel_triangles must give each pixel a triangle")
+    ta = a["appearance_modes"].shape[1]
+    _check(a["appearance_mean"].shape == (3 * n,), path, "appearance_mean length != 3 * pixels")
+    _check(a["appearance_modes"].shape[0] == 3 * n, path, "appearance_modes rows != 3 * pixels")
+    _check(a["appearance_variances"].shape == (ta,), path, "appearance_variances length != appearance modes")
+    q = a["combined_modes"]
+    _check(q.shape[0] == ts + ta and q.shape[1] >= 1, path, "combined_modes rows != shape + appearance modes")
+    _check(a["combined_variances"].shape == (q.shape[1],), path, "combined_variances length != combined modes")
+    for name, arr in a.items():
+        if arr.dtype.kind == "f":
+            _check(bool(np.all(np.isfinite(arr))), path, f"{name} holds NaN or infinity")
+    ref_pts = a["reference_points"]
+    _check(bool(np.all(pixels.max(axis=0) <= np.ceil(ref_pts.max(axis=0)) + 2)), path,
+           "pixels lie outside the reference shape")
+    try:
+        ref = make_reference_frame(ref_pts, tri, pixels, owner)
+    except ValueError as exc:
+        raise ModelFileError(f"{path}: reference frame: {exc}") from None
+    return Model(
+        mean_shape=np.array(a["mean_shape"]),
+        shape_modes=np.array(a["shape_modes"]),
+        shape_variances=np.array(a["shape_variances"]),
+        reference=ref,
+        appearance_mean=a["appearance_mean"],
+        appearance_modes=a["appearance_modes"],
+        appearance_variances=np.array(a["appearance_variances"]),
+        shape_weight=w_s,
+        combined_modes=np.array(q),
+        combined_variances=np.array(a["combined_variances"]),
+        meta=meta,
+        model_id=model_id,
+    )
+
+
+def model_info(model: Model) -> dict:
+    """The summary ``facecast info`` prints."""
+    meta = model.meta
+    return {
+        "model_id": model.model_id,
+        "n_train": meta.get("n_train"),
+        "n_landmarks": model.n_landmarks,
+        "n_pixels": model.reference.n_pixels,
+        "t_shape": model.t_shape,
+        "t_appearance": model.t_appearance,
+        "t_combined": model.t_combined,
+        "variance": meta.get("variance"),
+        "sub_variance": meta.get("sub_variance"),
+        "combined_explained": meta.get("combined_explained"),
+        "reference": meta.get("reference"),
+        "segments": meta.get("segments", "whole"),
+        "shape_weight": model.shape_weight,
+        "clips": len(meta.get("clips", [])),
+        "frames_skipped": meta.get("frames_skipped"),
+        "reference_size": list(model.reference.size),
+    }

@@ -1,0 +1,3 @@
+from facecast.cli import main
+import sys
+sys.exit(main())

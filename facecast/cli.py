@@ -1,0 +1,188 @@
+"""The ``facecast`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from facecast.errors import FacecastError
+
+
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
+    if not 0.0 < value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}")
+    return value
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}")
+    return value
+
+
+def cmd_build(args) -> int:
+    from facecast.codec.build import build_model
+    from facecast.codec.modelio import save_model
+    from facecast.corpus import open_corpus
+
+    params = {"enlarge": args.enlarge} if args.enlarge is not None else None
+    corpus = open_corpus(args.corpus, clips=args.clips)
+    model, report = build_model(corpus, variance=args.variance, count=args.count,
+                                reference=args.reference, reference_params=params,
+                                sub_variance=args.sub_variance, pca_method=args.pca,
+                                progress=not args.quiet)
+    model_id = save_model(model, args.output)
+    print(f"{args.output}: model {model_id}, {report.summary()}, t_shape {model.t_shape}, "
+          f"t_appearance {model.t_appearance}, t_combined {model.t_combined}, "
+          f"{model.reference.n_pixels} pixels", file=sys.stderr)
+    return 0
+
+
+def cmd_info(args) -> int:
+    from facecast.codec.modelio import load_model, model_info
+
+    info = model_info(load_model(args.model))
+    if args.json:
+        print(json.dumps(info))
+    else:
+        for key, value in info.items():
+            print(f"{key:>20}: {value}")
+    return 0
+
+
+def cmd_eval_reconstruct(args) -> int:
+    from facecast.codec.modelio import load_model
+    from facecast.corpus import open_corpus
+    from facecast.evaluate import reconstruct
+
+    model = load_model(args.model)
+    corpus = open_corpus(args.corpus, clips=args.clips)
+    result = reconstruct(model, corpus, progress=not args.quiet, held_out=args.held_out)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for key, value in result.items():
+            print(f"{key:>16}: {value}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from facecast.demo import run_demo
+
+    result = run_demo(args.output, args.corpus, train_clips=args.train_clips,
+                      variance=args.variance, progress=not args.quiet)
+    print(f"wrote {result['video']} (original | reconstruction), {result['frames']} frames of "
+          f"held-out clip {result['held_out_clip']}, model of {result['train_frames']} frames, "
+          f"t = {result['t_combined']} parameters")
+    print(f"PSNR: face {result['psnr_db']} dB, mouth {result['mouth_psnr_db']} dB, "
+          f"eyes {result['eyes_psnr_db']} dB")
+    return 0
+
+
+def cmd_figure1(args) -> int:
+    from facecast.figure1 import run_figure1
+
+    run_figure1(args.corpus, args.output, sizes=args.sizes, repeats=args.repeats,
+                seed=args.seed, progress=not args.quiet)
+    return 0
+
+
+def cmd_synthetic(args) -> int:
+    from facecast.synthetic import write_synthetic_corpus
+
+    root = write_synthetic_corpus(args.output, n_clips=args.clips, n_frames=args.frames,
+                                  progress=not args.quiet)
+    print(f"wrote a synthetic corpus of {args.clips} clips to {root}", file=sys.stderr)
+    return 0
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="facecast", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("build", help="build a combined model from a corpus")
+    p.add_argument("corpus", help="corpus folder with video/, landmarks/ (and align/)")
+    p.add_argument("-o", "--output", required=True, help="model file to write")
+    p.add_argument("--variance", type=_fraction, default=0.95,
+                   help="fraction of the combined variance kept (default 0.95)")
+    p.add_argument("--count", type=_positive, default=None,
+                   help="keep exactly this many combined parameters instead")
+    p.add_argument("--sub-variance", type=_fraction, default=None,
+                   help="fraction kept by the shape and appearance PCAs (default: --variance)")
+    p.add_argument("--reference", default="mean", help="reference-shape plugin: mean | canonical | ...")
+    p.add_argument("--enlarge", type=float, default=None,
+                   help="canonical reference: eye and mouth magnification (default 1.5)")
+    p.add_argument("--clips", type=_positive, default=None, help="use only the first N clips")
+    p.add_argument("--pca", default="auto", choices=["auto", "gram", "randomized"],
+                   help="appearance PCA method (default auto)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_build)
+
+    p = sub.add_parser("info", help="describe a model file")
+    p.add_argument("model")
+    p.add_argument("--json", action="store_true", help="one JSON object")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("eval", help="measure a model")
+    esub = p.add_subparsers(dest="what", required=True)
+    e = esub.add_parser("reconstruct", help="project and re-render every frame; PSNR by region")
+    e.add_argument("model")
+    e.add_argument("corpus")
+    e.add_argument("--json", action="store_true", help="one JSON object")
+    e.add_argument("--held-out", action="store_true", help="skip the clips the model was trained on")
+    e.add_argument("--clips", type=_positive, default=None, help="use only the first N clips")
+    e.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    e.set_defaults(func=cmd_eval_reconstruct)
+
+    p = sub.add_parser("demo", help="the main job: build, rebuild a held-out clip, write an mp4")
+    p.add_argument("--corpus", default=None,
+                   help="corpus folder (default ../shared/data/grid-s1, else a synthetic talker)")
+    p.add_argument("-o", "--output", default="out", help="output folder (default out/)")
+    p.add_argument("--train-clips", type=_positive, default=20, help="clips to train on (default 20)")
+    p.add_argument("--variance", type=_fraction, default=0.95)
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("figure1", help="the design paper's Figure 1: parameters against training images")
+    p.add_argument("corpus")
+    p.add_argument("-o", "--output", required=True, help="folder for figure1.csv and figure1.png")
+    p.add_argument("--sizes", type=_positive, nargs="+", default=None,
+                   help="training-set sizes (default 50 100 200 500 1000 2000 5000 10000 all)")
+    p.add_argument("--repeats", type=_positive, default=20, help="random models per size (default 20)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_figure1)
+
+    p = sub.add_parser("synthetic", help="write the synthetic talker corpus")
+    p.add_argument("output")
+    p.add_argument("--clips", type=_positive, default=6)
+    p.add_argument("--frames", type=_positive, default=50)
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_synthetic)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = make_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except FacecastError as exc:
+        print(f"facecast: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("facecast: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

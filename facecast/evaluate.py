@@ -1,0 +1,95 @@
+"""Objective measures of a model on a corpus: reconstruction PSNR by face region.
+
+Regions follow the issue's definition, from the frame's own 68 corpus landmarks:
+the face is the convex hull shrunk by 3 pixels; the mouth the hull of points
+48-59 and each eye the hull of 36-41 / 42-47, grown by 3 pixels. PSNR is over
+8-bit RGB, errors pooled as MSE over all frames, then converted.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from facecast.codec.model import Model, project, render
+from facecast.corpus import Corpus, FrameReport, iter_labelled_frames
+
+MOUTH = list(range(48, 60))
+RIGHT_EYE = list(range(36, 42))
+LEFT_EYE = list(range(42, 48))
+MARGIN = 3
+
+
+def hull_mask(points: np.ndarray, size: tuple[int, int], grow: int = 0) -> np.ndarray:
+    """Boolean (h, w) mask of the convex hull of ``points``, grown (or shrunk, if < 0) by |grow| px."""
+    mask = np.zeros(size, dtype=np.uint8)
+    hull = cv2.convexHull(np.round(points * 16).astype(np.int32))
+    cv2.fillConvexPoly(mask, hull, 1, cv2.LINE_8, 4)
+    if grow:
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * abs(grow) + 1,) * 2)
+        mask = (cv2.dilate if grow > 0 else cv2.erode)(mask, kernel)
+    return mask.astype(bool)
+
+
+def region_masks(landmarks: np.ndarray, size: tuple[int, int]) -> dict[str, np.ndarray]:
+    """The face, mouth and eyes masks of one frame."""
+    eyes = hull_mask(landmarks[RIGHT_EYE], size, MARGIN) | hull_mask(landmarks[LEFT_EYE], size, MARGIN)
+    return {"face": hull_mask(landmarks, size, -MARGIN),
+            "mouth": hull_mask(landmarks[MOUTH], size, MARGIN),
+            "eyes": eyes}
+
+
+def psnr_from_mse(mse: float) -> float:
+    return float("inf") if mse <= 0 else float(10.0 * np.log10(255.0 ** 2 / mse))
+
+
+@dataclass
+class ErrorPool:
+    """Squared error and pixel-value count per region, pooled over frames."""
+
+    sse: dict[str, float] = field(default_factory=lambda: {"face": 0.0, "mouth": 0.0, "eyes": 0.0})
+    count: dict[str, int] = field(default_factory=lambda: {"face": 0, "mouth": 0, "eyes": 0})
+
+    def add(self, original: np.ndarray, rebuilt: np.ndarray, landmarks: np.ndarray) -> None:
+        diff = original.astype(np.float32) - rebuilt.astype(np.float32)
+        sq = (diff * diff).sum(axis=2)
+        for name, mask in region_masks(landmarks, original.shape[:2]).items():
+            self.sse[name] += float(sq[mask].sum())
+            self.count[name] += int(mask.sum()) * original.shape[2]
+
+    def psnr(self, region: str) -> float:
+        return psnr_from_mse(self.sse[region] / max(self.count[region], 1))
+
+
+def reconstruct(model: Model, corpus: Corpus, progress: bool = True,
+                held_out: bool = False) -> dict:
+    """Project every frame of ``corpus`` with its landmarks, render it back, and measure.
+
+    ``held_out`` skips the clips the model was trained on (by name).
+    """
+    if held_out:
+        trained = set(model.meta.get("clips", []))
+        corpus = Corpus(corpus.root, tuple(c for c in corpus.clips if c.name not in trained))
+    pool, report = ErrorPool(), FrameReport()
+    render_seconds, frames = 0.0, 0
+    for _clip, _index, image, landmarks in iter_labelled_frames(corpus, report, progress):
+        pose, c = project(model, image, landmarks)
+        start = time.perf_counter()
+        rebuilt = render(model, pose, c, image)
+        render_seconds += time.perf_counter() - start
+        pool.add(image, rebuilt, landmarks)
+        frames += 1
+    return {
+        "frames": frames,
+        "clips": len(corpus.clips),
+        "frames_skipped": report.frames_skipped,
+        "psnr_db": round(pool.psnr("face"), 3),
+        "mouth_psnr_db": round(pool.psnr("mouth"), 3),
+        "eyes_psnr_db": round(pool.psnr("eyes"), 3),
+        "fps": round(frames / render_seconds, 1) if render_seconds else 0.0,
+        "t_combined": model.t_combined,
+        "model_id": model.model_id,
+    }
