@@ -36,6 +36,9 @@ from facecast.codec.procrustes import align_similarity, apply_pose, invert_pose
 from facecast.codec.warp import ReferenceFrame, rasterise, sample_frame, triangle_affines
 from facecast.errors import ModelError
 
+# Bicubic for the same reason as warp.SAMPLE_INTERPOLATION.
+RENDER_INTERPOLATION = cv2.INTER_CUBIC
+
 
 @dataclass(frozen=True, eq=False)
 class Model:
@@ -208,7 +211,7 @@ class Renderer:
         mapy = a[3] * xs
         mapy += a[4] * ys
         mapy += a[5]
-        face = cv2.remap(self.texture(c), mapx, mapy, cv2.INTER_LINEAR,
+        face = cv2.remap(self.texture(c), mapx, mapy, RENDER_INTERPOLATION,
                          borderMode=cv2.BORDER_CONSTANT)
         np.copyto(out[y0:y1, x0:x1], face, where=(index >= 0)[..., None])
         return out

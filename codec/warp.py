@@ -26,6 +26,10 @@ from facecast.errors import ModelError
 
 # Fixed-point bits for cv2's polygon rasteriser: vertices land on 1/16 pixel.
 _SHIFT = 4
+# Bicubic: a frame is resampled twice on its way through the model (into the
+# reference, then back), and bilinear twice costs ~4 dB of face PSNR even at
+# 100% variance (41.5 against 46.1 dB on four GRID clips).
+SAMPLE_INTERPOLATION = cv2.INTER_CUBIC
 
 
 def triangulate(points: np.ndarray) -> np.ndarray:
@@ -131,7 +135,7 @@ def sample_frame(ref: ReferenceFrame, image: np.ndarray, landmarks: np.ndarray) 
     src = np.einsum("nk,nkd->nd", ref.bary, landmarks[tri])  # (N, 2)
     mapx = src[:, 0].astype(np.float32).reshape(1, -1)
     mapy = src[:, 1].astype(np.float32).reshape(1, -1)
-    out = cv2.remap(image, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    out = cv2.remap(image, mapx, mapy, SAMPLE_INTERPOLATION, borderMode=cv2.BORDER_REPLICATE)
     return out.reshape(ref.n_pixels, -1).astype(np.float32)
 
 
