@@ -16,7 +16,8 @@ import numpy as np
 
 from facecast.codec.model import Model
 from facecast.codec.pca import PCA, modes_for, pca
-from facecast.codec.procrustes import generalised_procrustes
+from facecast.codec.procrustes import (align_similarity_batch, generalised_procrustes, invert_pose,
+                                      normalise_shape)
 from facecast.codec.warp import ReferenceFrame, make_reference_frame, sample_frame, triangulate
 from facecast.corpus import Corpus, FrameReport, iter_labelled_frames, read_landmarks
 from facecast.errors import ModelError
@@ -150,7 +151,8 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
     area = float(np.mean([hull_area(s) for s in training.shapes[:: max(1, n // 500)]]))
     ref, params = make_reference(mean, reference, reference_params, area)
     data = sample_appearance(corpus, ref, training, progress)
-    app_pca = pca(data, sub_variance, method=pca_method)
+    app_pca = pca(data, sub_variance, method=pca_method,
+                  label="appearance PCA" if progress else None)
     # b_a in blocks, to avoid a second (n, 3N) temporary
     b_a = np.empty((n, app_pca.components.shape[1]), dtype=np.float64)
     mean32 = app_pca.mean.astype(np.float32)
@@ -178,10 +180,17 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
         "pca_method": pca_method,
         "segments": "whole",
     }
-    # Shape modes are fitted to aligned shapes whose mean is the Procrustes mean
-    # up to float error; the model uses the PCA mean, so b_s = 0 is the mean shape.
+    # The model's mean is the mean of the aligned shapes (so b_s = 0 is the mean
+    # shape); new shapes are aligned to its unit-norm version, the Procrustes mean,
+    # exactly as the training shapes were (Model.alignment_target).
+    mean_shape = shape_pca.mean.reshape(p, 2)
+    # Every training frame's pose, by the same convention as model.shape_params.
+    poses = np.stack([invert_pose(q_) for q_ in
+                      align_similarity_batch(training.shapes, normalise_shape(mean_shape))])
+    clip_index = {c.name: i for i, c in enumerate(corpus.clips)}
+    frame_refs = np.array([(clip_index[c], i) for c, i in training.frames], dtype=np.int32)
     model = Model(
-        mean_shape=shape_pca.mean.reshape(p, 2),
+        mean_shape=mean_shape,
         shape_modes=shape_pca.components,
         shape_variances=shape_pca.variances,
         reference=ref,
@@ -192,5 +201,7 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
         combined_modes=q,
         combined_variances=q_var,
         meta=meta,
+        training_poses=poses,
+        training_frames=frame_refs,
     )
     return model, training.report

@@ -32,7 +32,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from facecast.codec.procrustes import align_similarity, apply_pose, invert_pose
+from facecast.codec.procrustes import align_similarity, apply_pose, invert_pose, normalise_shape
 from facecast.codec.warp import ReferenceFrame, rasterise, sample_frame, triangle_affines
 from facecast.errors import ModelError
 
@@ -56,6 +56,11 @@ class Model:
     combined_variances: np.ndarray     # (t,)
     meta: dict[str, Any] = field(default_factory=dict)
     model_id: str = ""
+    # The pose of every training frame, (n, 4), and which frame it is: (n, 2) rows of
+    # (index into meta["clips"], frame index). Kept for synthesis and analysis; a
+    # decoder needs neither.
+    training_poses: np.ndarray | None = None
+    training_frames: np.ndarray | None = None
 
     @property
     def n_landmarks(self) -> int:
@@ -76,6 +81,16 @@ class Model:
     @functools.cached_property
     def renderer(self) -> "Renderer":
         return Renderer(self)
+
+    @functools.cached_property
+    def alignment_target(self) -> np.ndarray:
+        """The unit-norm Procrustes mean that training shapes were aligned to.
+
+        ``mean_shape`` is the mean of the aligned shapes, a little shorter than the
+        Procrustes mean they were aligned to (by the mean cos^2 of their angles);
+        aligning new shapes to it instead would bias every b_s.
+        """
+        return normalise_shape(self.mean_shape)
 
 
 def check_c(model: Model, c: np.ndarray) -> np.ndarray:
@@ -100,7 +115,7 @@ def check_landmarks(model: Model, landmarks: np.ndarray) -> np.ndarray:
 def shape_params(model: Model, landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(pose, b_s): the similarity from the model frame to the image, and the shape weights."""
     lm = check_landmarks(model, landmarks)
-    to_model = align_similarity(lm, model.mean_shape)
+    to_model = align_similarity(lm, model.alignment_target)
     aligned = apply_pose(to_model, lm)
     b_s = model.shape_modes.T @ (aligned - model.mean_shape).ravel()
     return invert_pose(to_model), b_s

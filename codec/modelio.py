@@ -50,6 +50,9 @@ def save_model(model: Model, path: str | os.PathLike) -> str:
         "combined_modes": model.combined_modes.astype("<f8"),
         "combined_variances": model.combined_variances.astype("<f8"),
     }
+    if model.training_poses is not None:
+        arrays["training_poses"] = model.training_poses.astype("<f8")
+        arrays["training_frames"] = model.training_frames.astype("<i4")
     return write_model_file(path, meta, arrays)
 
 
@@ -91,8 +94,17 @@ def load_model(path: str | os.PathLike) -> Model:
     for name, arr in a.items():
         if arr.dtype.kind == "f":
             _check(bool(np.all(np.isfinite(arr))), path, f"{name} holds NaN or infinity")
+    poses, refs = a.get("training_poses"), a.get("training_frames")
+    if poses is not None or refs is not None:
+        _check(poses is not None and refs is not None and poses.dtype == np.float64
+               and refs.dtype == np.int32 and poses.ndim == 2 and poses.shape[1:] == (4,)
+               and refs.shape == (len(poses), 2), path, "training_poses (n, 4) <f8 and "
+               "training_frames (n, 2) <i4 must come together")
+        _check(bool(np.all((refs[:, 0] >= 0) & (refs[:, 0] < len(meta.get("clips", []))))), path,
+               "training_frames names a clip not in meta 'clips'")
     ref_pts = a["reference_points"]
-    _check(bool(np.all(pixels.max(axis=0) <= np.ceil(ref_pts.max(axis=0)) + 2)), path,
+    # The reference texture is ceil(max) + 2 wide and high (warp.make_reference_frame).
+    _check(bool(np.all(pixels.max(axis=0) < np.ceil(ref_pts.max(axis=0)) + 2)), path,
            "pixels lie outside the reference shape")
     try:
         ref = make_reference_frame(ref_pts, tri, pixels, owner)
@@ -111,6 +123,8 @@ def load_model(path: str | os.PathLike) -> Model:
         combined_variances=np.array(a["combined_variances"]),
         meta=meta,
         model_id=model_id,
+        training_poses=None if poses is None else np.array(poses),
+        training_frames=None if refs is None else np.array(refs),
     )
 
 

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from facecast.errors import ModelError
+from facecast.progress import Progress
 
 GRAM_LIMIT = 3000
 
@@ -83,12 +84,16 @@ def pca_exact(data: np.ndarray, variance: float | None = 0.95,
 
 
 def pca_gram(data: np.ndarray, variance: float | None = 0.95,
-             count: int | None = None) -> PCA:
+             count: int | None = None, bar: Progress | None = None) -> PCA:
     """PCA through the (n, n) Gram matrix: exact, for n up to a few thousand."""
     x, mean = _center(data)
     n = len(x)
     gram = (x @ x.T).astype(np.float64)
+    if bar:
+        bar.update()
     vals, vecs = np.linalg.eigh(gram)
+    if bar:
+        bar.update()
     keep = vals > vals.max() * 1e-10
     vals, vecs = vals[keep], vecs[:, keep]
     components = (x.T @ vecs.astype(x.dtype)) / np.sqrt(vals).astype(x.dtype)
@@ -114,7 +119,7 @@ def _rank_guess(x: np.ndarray, variance: float | None, count: int | None, seed: 
 
 def pca_randomized(data: np.ndarray, variance: float | None = 0.95,
                    count: int | None = None, rank: int | None = None, power_iter: int = 2,
-                   seed: int = 0) -> PCA:
+                   seed: int = 0, bar: Progress | None = None) -> PCA:
     """Randomised PCA; grows the sketch rank until ``variance`` (or ``count``) is covered."""
     x, mean = _center(data)
     n, d = x.shape
@@ -122,6 +127,8 @@ def pca_randomized(data: np.ndarray, variance: float | None = 0.95,
     rng = np.random.default_rng(seed)
     limit = min(n, d)
     k = min(rank or _rank_guess(x, variance, count, seed), limit)
+    if bar:
+        bar.update()
     while True:
         sketch = min(k + 16, limit)
         omega = rng.standard_normal((d, sketch)).astype(x.dtype)
@@ -131,10 +138,14 @@ def pca_randomized(data: np.ndarray, variance: float | None = 0.95,
             q, _ = np.linalg.qr(y)
             q, _ = np.linalg.qr(x.T @ q)
             y = x @ q
+            if bar:
+                bar.update()
         q, _ = np.linalg.qr(y)
         small = q.T @ x                                  # (sketch, d)
         _, s, vt = np.linalg.svd(small, full_matrices=False)
         vals = (s.astype(np.float64) ** 2) / max(n - 1, 1)
+        if bar:
+            bar.update()
         covered = vals[:k].sum() / total if total > 0 else 1.0
         enough = (count is not None and k >= min(count, limit)) or (
             count is None and variance is not None and covered >= variance)
@@ -144,8 +155,11 @@ def pca_randomized(data: np.ndarray, variance: float | None = 0.95,
 
 
 def pca(data: np.ndarray, variance: float | None = 0.95, count: int | None = None,
-        method: str = "auto") -> PCA:
-    """PCA of the rows of ``data`` by ``method``: "auto", "exact", "gram" or "randomized"."""
+        method: str = "auto", label: str | None = None) -> PCA:
+    """PCA of the rows of ``data`` by ``method``: "auto", "exact", "gram" or "randomized".
+
+    With ``label``, a progress line counts the method's steps on stderr.
+    """
     n, d = data.shape
     if n < 2:
         raise ModelError(f"PCA needs at least 2 samples, got {n}")
@@ -153,8 +167,9 @@ def pca(data: np.ndarray, variance: float | None = 0.95, count: int | None = Non
         method = "exact" if d <= 512 else ("gram" if n <= GRAM_LIMIT else "randomized")
     if method == "exact":
         return pca_exact(data, variance, count)
-    if method == "gram":
-        return pca_gram(data, variance, count)
-    if method == "randomized":
-        return pca_randomized(data, variance, count)
-    raise ModelError(f"method: expected auto, exact, gram or randomized, got {method!r}")
+    if method not in ("gram", "randomized"):
+        raise ModelError(f"method: expected auto, exact, gram or randomized, got {method!r}")
+    with Progress(f"{label} ({method})" if label else "", enabled=label is not None) as bar:
+        if method == "gram":
+            return pca_gram(data, variance, count, bar)
+        return pca_randomized(data, variance, count, bar=bar)

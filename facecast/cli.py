@@ -81,7 +81,8 @@ def cmd_demo(args) -> int:
     from facecast.demo import run_demo
 
     result = run_demo(args.output, args.corpus, train_clips=args.train_clips,
-                      variance=args.variance, progress=not args.quiet)
+                      variance=args.variance, progress=not args.quiet,
+                      synthetic=args.synthetic)
     print(f"wrote {result['video']} (original | reconstruction), {result['frames']} frames of "
           f"held-out clip {result['held_out_clip']}, model of {result['train_frames']} frames, "
           f"t = {result['t_combined']} parameters")
@@ -149,6 +150,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--corpus", default=None,
                    help="corpus folder (default ../shared/data/grid-s1, else a synthetic talker)")
     p.add_argument("-o", "--output", default="out", help="output folder (default out/)")
+    p.add_argument("--synthetic", action="store_true", help="use the synthetic talker even if a corpus is found")
     p.add_argument("--train-clips", type=_positive, default=20, help="clips to train on (default 20)")
     p.add_argument("--variance", type=_fraction, default=0.95)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")

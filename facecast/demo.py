@@ -43,17 +43,17 @@ def side_by_side(left: np.ndarray, right: np.ndarray) -> np.ndarray:
 
 def run_demo(out_dir: str | os.PathLike = "out", corpus_path: str | os.PathLike | None = None,
              train_clips: int = 20, variance: float = 0.95, reference: str = "mean",
-             progress: bool = True) -> dict:
+             progress: bool = True, synthetic: bool = False) -> dict:
     """Build, reconstruct one held-out clip, write ``out_dir/demo.mp4``; returns the figures."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     source = "named corpus"
-    if corpus_path is None:
+    if corpus_path is None and not synthetic:
         corpus_path = find_default_corpus()
         source = "GRID s1 (../shared/data/grid-s1)"
     if corpus_path is None:
-        source = "synthetic talker (no corpus found)"
-        print("facecast demo: no corpus found; drawing a synthetic talker", file=sys.stderr)
+        source = "synthetic talker" if synthetic else "synthetic talker (no corpus found)"
+        print(f"facecast demo: {source}: drawing it", file=sys.stderr)
         corpus_path = write_synthetic_corpus(out / "synthetic-corpus", n_clips=8, n_frames=50,
                                              progress=progress)
         train_clips = min(train_clips, 7)

@@ -16,6 +16,7 @@ import numpy as np
 
 from facecast.codec.model import Model, project, render
 from facecast.corpus import Corpus, FrameReport, iter_labelled_frames
+from facecast.errors import CorpusError
 
 MOUTH = list(range(48, 60))
 RIGHT_EYE = list(range(36, 42))
@@ -73,6 +74,9 @@ def reconstruct(model: Model, corpus: Corpus, progress: bool = True,
     if held_out:
         trained = set(model.meta.get("clips", []))
         corpus = Corpus(corpus.root, tuple(c for c in corpus.clips if c.name not in trained))
+        if not corpus.clips:
+            raise CorpusError(f"{corpus.root}: no held-out clips; the model was trained on all of "
+                              f"the {len(trained)} clips it names")
     pool, report = ErrorPool(), FrameReport()
     render_seconds, frames = 0.0, 0
     for _clip, _index, image, landmarks in iter_labelled_frames(corpus, report, progress):
@@ -82,6 +86,8 @@ def reconstruct(model: Model, corpus: Corpus, progress: bool = True,
         render_seconds += time.perf_counter() - start
         pool.add(image, rebuilt, landmarks)
         frames += 1
+    if frames == 0:
+        raise CorpusError(f"{corpus.root}: no frame with landmarks to evaluate")
     return {
         "frames": frames,
         "clips": len(corpus.clips),
