@@ -31,6 +31,16 @@ def _positive(text: str) -> int:
     return value
 
 
+def _emit(result: dict, as_json: bool) -> None:
+    """Print ``result`` as one JSON object, or as aligned ``key: value`` lines."""
+    if as_json:
+        print(json.dumps(result))
+        return
+    width = max(len(k) for k in result)
+    for key, value in result.items():
+        print(f"{key:>{width}}: {value}")
+
+
 def cmd_build(args) -> int:
     from facecast.codec.build import build_model
     from facecast.codec.modelio import save_model
@@ -52,12 +62,7 @@ def cmd_build(args) -> int:
 def cmd_info(args) -> int:
     from facecast.codec.modelio import load_model, model_info
 
-    info = model_info(load_model(args.model))
-    if args.json:
-        print(json.dumps(info))
-    else:
-        for key, value in info.items():
-            print(f"{key:>20}: {value}")
+    _emit(model_info(load_model(args.model)), args.json)
     return 0
 
 
@@ -68,12 +73,7 @@ def cmd_eval_reconstruct(args) -> int:
 
     model = load_model(args.model)
     corpus = open_corpus(args.corpus, clips=args.clips)
-    result = reconstruct(model, corpus, progress=not args.quiet, held_out=args.held_out)
-    if args.json:
-        print(json.dumps(result))
-    else:
-        for key, value in result.items():
-            print(f"{key:>16}: {value}")
+    _emit(reconstruct(model, corpus, progress=not args.quiet, held_out=args.held_out), args.json)
     return 0
 
 
