@@ -25,8 +25,8 @@ from facecast.plugins.reference import check_params, reference_shapes
 from facecast.progress import track
 
 # Border, in pixels, around the reference shape inside its texture: room for the
-# renderer's ring of edge copies.
-REFERENCE_MARGIN = 4
+# renderer's 4-pixel ring of edge copies (model._texture_fill).
+REFERENCE_MARGIN = 5
 
 
 @dataclass(frozen=True)

@@ -171,18 +171,28 @@ class Renderer:
         self.shape_basis = model.shape_modes @ (q[:ts] / model.shape_weight)   # (2p, t)
         app_basis = (model.appearance_modes.astype(np.float64) @ q[ts:]).astype(np.float32)
         h, w = model.reference.size
-        dst, src = _texture_fill(model.reference)
-        order = np.argsort(dst)           # write the texture in memory order
-        self.dst_index, self.src_index = dst[order], src[order]
-        # Rows of the folded basis arranged in texture order, ring copies
-        # included, so equation (2) writes the texture with one sequential scatter.
-        rows = (3 * self.src_index[:, None] + np.arange(3)).ravel()
+        mask_dst, ring_dst, ring_src = _texture_fill(model.reference)
+        order = np.argsort(mask_dst)      # write the texture in memory order
+        # Rows of the folded basis arranged in texture order, so equation (2)
+        # writes the texture with one sequential scatter; the ring around the mask
+        # is then copied from its nearest mask pixels, outside the matrix product.
+        rows = (3 * order[:, None] + np.arange(3)).ravel()
         self.tex_mean = np.asarray(model.appearance_mean, np.float32)[rows]
         self.tex_basis = np.ascontiguousarray(app_basis[rows])
         self.app_mean = np.asarray(model.appearance_mean, dtype=np.float32)
         self.app_basis = app_basis
-        self.tex_rows = (3 * self.dst_index[:, None] + np.arange(3)).ravel()
+        channels = np.arange(3)
+        self.tex_rows = (3 * mask_dst[order][:, None] + channels).ravel()
+        self.ring_rows = (3 * ring_dst[:, None] + channels).ravel()
+        self.ring_src_rows = (3 * mask_dst[ring_src][:, None] + channels).ravel()
         self._tex = np.zeros((h, w, 3), dtype=np.uint8)
+        corners = model.reference.points[self.triangles]          # (T, 3, 2)
+        self._table = np.zeros((10, len(self.triangles) + 1), dtype=np.float32)
+        self._table[6] = np.append(corners[..., 0].min(axis=1) - 1.0, -1.0)
+        self._table[7] = np.append(corners[..., 0].max(axis=1) + 1.0, -1.0)
+        self._table[8] = np.append(corners[..., 1].min(axis=1) - 1.0, -1.0)
+        self._table[9] = np.append(corners[..., 1].max(axis=1) + 1.0, -1.0)
+        self._table[2, -1] = self._table[5, -1] = -1.0
         self.n_triangles = len(self.triangles)
 
     def landmarks(self, pose: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -198,7 +208,9 @@ class Renderer:
         g += self.tex_mean
         np.clip(g, 0.0, 255.0, out=g)
         g += 0.5
-        self._tex.reshape(-1)[self.tex_rows] = g.astype(np.uint8)
+        flat = self._tex.reshape(-1)
+        flat[self.tex_rows] = g.astype(np.uint8)
+        flat[self.ring_rows] = flat[self.ring_src_rows]
         return self._tex
 
     def render(self, pose: np.ndarray, c: np.ndarray, background: np.ndarray) -> np.ndarray:
@@ -212,11 +224,11 @@ class Renderer:
             return out                                   # the face is off the frame
         index = rasterise(lm, self.triangles, (y1 - y0, x1 - x0), (x0, y0))
         affines = triangle_affines(lm, self.ref_points, self.triangles)
-        # Outside pixels get an all-zero affine row that maps them to (-1, -1):
-        # remap's constant border gives 0 there, and the mask drops them.
-        table = np.zeros((6, self.n_triangles + 1), dtype=np.float32)
-        table[:, :-1] = affines.reshape(-1, 6).T
-        table[2, -1] = table[5, -1] = -1.0
+        # Columns: the six affine coefficients of each triangle, then the bounds of
+        # its reference triangle. Outside pixels get an all-zero affine and bounds
+        # that map them to (-1, -1): remap's constant border, which the mask drops.
+        table = self._table
+        table[:6, :-1] = affines.reshape(-1, 6).T
         a = table[:, index]                              # index -1 selects the last column
         xs = np.arange(x0, x1, dtype=np.float32)[None, :]
         ys = np.arange(y0, y1, dtype=np.float32)[:, None]
@@ -226,20 +238,28 @@ class Renderer:
         mapy = a[3] * xs
         mapy += a[4] * ys
         mapy += a[5]
+        # A nearly flat image triangle (a sliver along the jaw, a closing mouth) has
+        # so steep a map that its edge pixels land far outside its reference
+        # triangle, off the texture; hold every pixel to its triangle's box.
+        np.clip(mapx, a[6], a[7], out=mapx)
+        np.clip(mapy, a[8], a[9], out=mapy)
         face = cv2.remap(self.texture(c), mapx, mapy, RENDER_INTERPOLATION,
                          borderMode=cv2.BORDER_CONSTANT)
         np.copyto(out[y0:y1, x0:x1], face, where=(index >= 0)[..., None])
         return out
 
 
-def _texture_fill(ref: ReferenceFrame, ring: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    """Flat texture indices to write, and which model pixel each takes its value from.
+def _texture_fill(ref: ReferenceFrame, ring: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where the model pixels go in the flat texture, and the ring that pads them.
 
-    The mask pixels write themselves; a ``ring`` of pixels around the mask copies
-    the nearest mask pixel, found once with a distance transform.
+    Returns the flat texture index of every model pixel (in model order), the flat
+    indices of a ``ring`` of pixels around the mask, and for each ring pixel the
+    model pixel nearest to it (one distance transform). Bicubic sampling reads two
+    pixels beyond a position and the rasteriser's edge pixels land up to a pixel or
+    so outside the reference triangles; a 4-pixel ring keeps all of them off black.
     """
     h, w = ref.size
-    xs, ys = ref.pixels[:, 0], ref.pixels[:, 1]
+    xs, ys = ref.pixels[:, 0].astype(np.int64), ref.pixels[:, 1].astype(np.int64)
     mask = np.zeros((h, w), dtype=np.uint8)
     mask[ys, xs] = 1
     owner = np.full((h, w), -1, dtype=np.int64)
@@ -252,6 +272,4 @@ def _texture_fill(ref: ReferenceFrame, ring: int = 2) -> tuple[np.ndarray, np.nd
     label_to_pixel[labels.ravel()[scan]] = owner.ravel()[scan]
     grown = cv2.dilate(mask, np.ones((2 * ring + 1, 2 * ring + 1), np.uint8))
     ring_flat = np.flatnonzero((grown > 0) & (mask == 0))
-    dst = np.concatenate([ys * w + xs, ring_flat])
-    src = np.concatenate([np.arange(ref.n_pixels), label_to_pixel[labels.ravel()[ring_flat]]])
-    return dst.astype(np.int64), src.astype(np.int64)
+    return ys * w + xs, ring_flat.astype(np.int64), label_to_pixel[labels.ravel()[ring_flat]]

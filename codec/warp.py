@@ -53,15 +53,19 @@ def rasterise(points: np.ndarray, triangles: np.ndarray, size: tuple[int, int],
     """Triangle index of every pixel of an (h, w) grid whose (0, 0) is ``origin``; -1 outside.
 
     Degenerate triangles (a closed mouth, a shut eye) are skipped: they cover no
-    area and their affine maps are singular.
+    area and their affine maps are singular. Triangles are drawn smallest first.
     """
     h, w = size
     index = np.full((h, w), -1, dtype=np.int32)
     fixed = np.round((points - np.asarray(origin, dtype=np.float64)) * (1 << _SHIFT)).astype(np.int32)
     corners = fixed[triangles]
-    areas = signed_areas(points, triangles)
+    areas = np.abs(signed_areas(points, triangles))
     fill = cv2.fillConvexPoly
-    for t in np.flatnonzero(np.abs(areas) > 1e-3).tolist():
+    # Smallest first: the rasteriser gives a pixel on a shared edge to the triangle
+    # drawn last, and a nearly flat triangle (a mouth about to close) has an affine
+    # map so steep that its edge pixels would sample far outside the texture.
+    order = np.argsort(areas, kind="stable")
+    for t in order[areas[order] > 1e-3].tolist():
         fill(index, corners[t], t, cv2.LINE_8, _SHIFT)
     return index
 

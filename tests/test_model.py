@@ -381,3 +381,26 @@ def test_grid_psnr_rises_with_variance_on_held_out_clips():
         psnr[v] = result["psnr_db"]
     assert psnr[0.7] < psnr[0.9] < psnr[0.95], psnr
     assert psnr[0.95] > 30.0, psnr
+
+
+@pytest.mark.corpus
+@pytest.mark.skipif(not (GRID_ROOT / "video").is_dir(), reason=f"{GRID_ROOT} not present")
+def test_grid_render_never_samples_off_the_texture():
+    # Regression: sliver triangles along the jaw used to send their edge pixels far
+    # outside the reference texture, painting black dots on the cheek (24 pixels in
+    # these 750 frames with the canonical reference, which stretches the cheeks). A
+    # black pixel where the original face is bright can only come from such a miss.
+    from facecast.corpus import iter_labelled_frames
+
+    corpus = open_corpus(GRID_ROOT)
+    model = build_model(Corpus(corpus.root, corpus.clips[:5]), reference="canonical",
+                        progress=False)[0]
+    black, frames = 0, 0
+    for _, _, image, landmarks in iter_labelled_frames(Corpus(corpus.root, corpus.clips[-10:]),
+                                                       progress=False):
+        pose, c = project(model, image, landmarks)
+        rebuilt = render(model, pose, c, image)
+        black += int(((rebuilt.sum(axis=2) < 30) & (image.sum(axis=2) > 150)).sum())
+        frames += 1
+    assert frames >= 700
+    assert black == 0
