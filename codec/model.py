@@ -158,7 +158,7 @@ class Renderer:
     Equation (2) is folded into two matrices, ``P_s W_s^-1 Q_s`` and ``P_a Q_a``,
     so a frame costs two matrix-vector products; the appearance is scattered
     into a reference texture padded by a ring of copies of its edge pixels (so
-    bilinear sampling at the face border never reads black), and each image
+    bicubic sampling at the face border never reads black), and each image
     pixel inside the face is mapped into that texture by its triangle's affine.
     """
 
