@@ -6,7 +6,6 @@ import argparse
 import json
 import os
 import sys
-from pathlib import Path
 
 from facecast.errors import FacecastError
 
@@ -145,6 +144,8 @@ def make_parser() -> argparse.ArgumentParser:
     e.add_argument("--clips", type=_positive, default=None, help="use only the first N clips")
     e.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     e.set_defaults(func=cmd_eval_reconstruct)
+    from facecast.codec_cli import add_commands, add_eval_codec  # the codec's commands (issue 4)
+    add_eval_codec(esub)
 
     p = sub.add_parser("demo", help="the main job: build, rebuild a held-out clip, write an mp4")
     p.add_argument("--corpus", default=None,
@@ -172,6 +173,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=_positive, default=50)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_synthetic)
+    add_commands(sub)
     return parser
 
 

@@ -19,3 +19,9 @@ class ModelError(FacecastError, ValueError):
 
 class PluginError(FacecastError, LookupError):
     """A plugin is unknown, malformed, or registered twice."""
+
+
+class BitstreamError(FacecastError, ValueError):
+    """A stream header, packet or stream file is malformed, truncated or for another model.
+
+    The message names the field at fault (spec/bitstream.md)."""

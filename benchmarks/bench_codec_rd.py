@@ -1,0 +1,242 @@
+"""Rate-distortion: the facecast codec against libx264, libx265 and libsvtav1 on the same faces.
+
+On held-out GRID clips (not in the model's training list): for each clip a fixed
+128x160 crop (w x h) centred on the clip's mean landmark position. The facecast
+codec encodes the clip's parameters (landmarks -> ``project``) two-pass at each
+target rate, and its decoded faces are rendered onto the original frames; the
+conventional codecs (PyAV) encode the cropped frames, yuv420p, at a sweep of
+CRF values (x264 veryslow, x265 slow, SVT-AV1 preset 4; their own default GOP, so
+one key frame per clip: generous to them, as facecast sends an intra frame
+every 0.5 s). Every PSNR is over the same pixels: the face region of each frame
+(facecast.evaluate: the landmarks' hull shrunk by 3 px) inside the crop, pooled
+over frames. Rates are the bytes written (stream-file bytes with headers for
+facecast, all packets for the others) over the clips' duration.
+
+For each facecast point it reports the bitrate each other codec needs for the
+same PSNR (log-rate interpolation along its curve) and the ratio, where the
+curves overlap. Writes a JSON table and a PNG plot (matplotlib, Agg).
+
+    python benchmarks/bench_codec_rd.py [--model out/m100.fcm] [--clips 10] \\
+        [--kbps 0.5 1 2 4 8] [-o out/bench/codec_rd]
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("SVT_LOG", "1")            # SVT-AV1: warnings and errors only
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from fractions import Fraction  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import av  # noqa: E402
+import numpy as np  # noqa: E402
+
+from _common import CORPUS, ROOT, need_corpus  # noqa: E402
+from facecast.codec.bitstream import Decoder, split_stream, stream_bytes  # noqa: E402
+from facecast.codec.encoder import encode_all  # noqa: E402
+from facecast.codec.model import render  # noqa: E402
+from facecast.codec.modelio import load_model  # noqa: E402
+from facecast.codec.ratecontrol import plan_two_pass  # noqa: E402
+from facecast.codec_eval import clip_params, held_out_corpus  # noqa: E402
+from facecast.corpus import iter_video, open_corpus  # noqa: E402
+from facecast.evaluate import psnr_from_mse, region_masks  # noqa: E402
+
+CROP_W, CROP_H = 128, 160
+FPS = 25
+CODECS = {
+    "libx264": ({"preset": "veryslow"}, "h264", "crf", [51, 45, 40, 36, 33, 30, 27, 24, 21, 18]),
+    "libx265": ({"preset": "slow", "x265-params": "log-level=error"}, "hevc", "crf",
+                [51, 45, 40, 36, 33, 30, 27, 24, 21, 18]),
+    "libsvtav1": ({"preset": "4"}, "libdav1d", "crf", [63, 58, 53, 48, 43, 38, 33, 28, 23]),
+}
+
+
+class Pool:
+    """Face-region squared error and count, and bytes, pooled over clips."""
+
+    def __init__(self):
+        self.sse, self.count, self.bytes = 0.0, 0, 0
+
+    def add(self, original_crop, decoded_crop, mask):
+        d = original_crop.astype(np.float64) - decoded_crop.astype(np.float64)
+        self.sse += float((d * d).sum(axis=2)[mask].sum())
+        self.count += int(mask.sum()) * 3
+
+    def psnr(self):
+        return psnr_from_mse(self.sse / max(self.count, 1))
+
+
+def crop_origin(landmarks: list[np.ndarray], size: tuple[int, int]) -> tuple[int, int]:
+    h, w = size
+    centre = np.mean([lm.mean(axis=0) for lm in landmarks], axis=0)
+    x0 = int(np.clip(round(centre[0] - CROP_W / 2), 0, w - CROP_W))
+    y0 = int(np.clip(round(centre[1] - CROP_H / 2), 0, h - CROP_H))
+    return x0, y0
+
+
+def conventional(name: str, crops: list[np.ndarray], value: int) -> tuple[int, list[np.ndarray]]:
+    """(bytes, decoded RGB crops) of one clip through one codec at one CRF."""
+    options, decoder_name, key, _ = CODECS[name]
+    enc = av.CodecContext.create(name, "w")
+    enc.width, enc.height, enc.pix_fmt = CROP_W, CROP_H, "yuv420p"
+    enc.time_base, enc.framerate = Fraction(1, FPS), Fraction(FPS)
+    enc.options = {**options, key: str(value)}
+    packets = []
+    for i, rgb in enumerate(crops):
+        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24").reformat(format="yuv420p")
+        frame.pts = i
+        packets += enc.encode(frame)
+    packets += enc.encode(None)
+    size = sum(p.size for p in packets) + len(enc.extradata or b"")
+    dec = av.CodecContext.create(decoder_name, "r")
+    if enc.extradata:
+        dec.extradata = enc.extradata
+    out = []
+    for p in packets:
+        out += [f.to_ndarray(format="rgb24") for f in dec.decode(p)]
+    out += [f.to_ndarray(format="rgb24") for f in dec.decode(None)]
+    if len(out) != len(crops):
+        raise RuntimeError(f"{name}: decoded {len(out)} of {len(crops)} frames")
+    return size, out
+
+
+def interpolate_rate(curve: list[tuple[float, float]], psnr: float) -> float | None:
+    """The rate at which a (kbps, psnr) curve reaches ``psnr``, log-rate linear; None outside it."""
+    pts = sorted(curve)
+    for (r0, p0), (r1, p1) in zip(pts, pts[1:]):
+        if min(p0, p1) <= psnr <= max(p0, p1) and p0 != p1:
+            t = (psnr - p0) / (p1 - p0)
+            return math.exp(math.log(r0) + t * (math.log(r1) - math.log(r0)))
+    return None
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--corpus", default=str(CORPUS))
+    ap.add_argument("--model", default=str(ROOT / "out" / "m100.fcm"))
+    ap.add_argument("--clips", type=int, default=10, help="held-out clips (default 10)")
+    ap.add_argument("--kbps", type=float, nargs="+", default=[0.5, 1.0, 2.0, 4.0, 8.0])
+    ap.add_argument("--codecs", nargs="+", default=list(CODECS))
+    ap.add_argument("-o", "--output", default=str(ROOT / "out" / "bench" / "codec_rd"),
+                    help="writes OUTPUT.json and OUTPUT.png")
+    ap.add_argument("--replot", action="store_true", help="only redraw OUTPUT.png from OUTPUT.json")
+    args = ap.parse_args()
+    if args.replot:
+        plot(json.loads(Path(args.output + ".json").read_text()), args.output + ".png")
+        return 0
+    model = load_model(args.model)
+    corpus = held_out_corpus(model, open_corpus(need_corpus(Path(args.corpus))), args.clips)
+    ours = {k: Pool() for k in args.kbps}
+    unquantised = Pool()
+    theirs = {(name, v): Pool() for name in args.codecs for v in CODECS[name][3]}
+    seconds = 0.0
+    started = time.perf_counter()
+    for item in clip_params(model, corpus):
+        clip = item.clip
+        video = list(iter_video(clip))                     # every frame, for the video codecs
+        h, w = video[0].shape[:2]
+        x0, y0 = crop_origin(item.landmarks, (h, w))
+        crops = [np.ascontiguousarray(f[y0:y0 + CROP_H, x0:x0 + CROP_W]) for f in video]
+        index = {int(p): i for i, p in enumerate(item.sequence.pts)}     # video frame -> row
+        masks = {p: region_masks(item.landmarks[i] - [x0, y0], (CROP_H, CROP_W))["face"]
+                 for p, i in index.items()}
+        seconds += len(video) / FPS
+        seq = item.sequence
+        for p, i in index.items():
+            plain = render(model, seq.pose[i], seq.c[i], video[p])[y0:y0 + CROP_H, x0:x0 + CROP_W]
+            unquantised.add(crops[p], plain, masks[p])
+        for kbps in args.kbps:
+            settings, schedule = plan_two_pass(model, kbps, seq)
+            _, packets = encode_all(settings, seq.frames(), schedule)
+            data = stream_bytes(settings.header, packets)
+            header, packet_bytes = split_stream(data)
+            decoder = Decoder(header, model)
+            decoded = {f.pts: f for pk in packet_bytes for f in decoder.decode(pk)}
+            ours[kbps].bytes += len(data)
+            last = None
+            for p in index:
+                f = decoded.get(p, last)
+                last = f
+                face = render(model, f.pose, f.c, video[p])[y0:y0 + CROP_H, x0:x0 + CROP_W]
+                ours[kbps].add(crops[p], face, masks[p])
+        for name in args.codecs:
+            for value in CODECS[name][3]:
+                size, out = conventional(name, crops, value)
+                pool = theirs[(name, value)]
+                pool.bytes += size
+                for p in index:
+                    pool.add(crops[p], out[p], masks[p])
+        print(f"{clip.name}: done ({time.perf_counter() - started:.0f} s)", file=sys.stderr)
+
+    def kbps_of(pool):
+        return 8 * pool.bytes / seconds / 1000
+
+    table = {"facecast": [{"kbps_target": k, "kbps": round(kbps_of(p), 4), "psnr_db": round(p.psnr(), 3)}
+                          for k, p in ours.items()],
+             "facecast_unquantised_psnr_db": round(unquantised.psnr(), 3)}
+    for name in args.codecs:
+        table[name] = [{"crf": v, "kbps": round(kbps_of(theirs[(name, v)]), 3),
+                        "psnr_db": round(theirs[(name, v)].psnr(), 3)} for v in CODECS[name][3]]
+    ratios = []
+    for point in table["facecast"]:
+        row = {"facecast_kbps": point["kbps"], "psnr_db": point["psnr_db"]}
+        for name in args.codecs:
+            rate = interpolate_rate([(q["kbps"], q["psnr_db"]) for q in table[name]], point["psnr_db"])
+            row[f"{name}_kbps"] = None if rate is None else round(rate, 3)
+            row[f"{name}_ratio"] = None if rate is None else round(rate / point["kbps"], 1)
+        ratios.append(row)
+    out = {"benchmark": "codec_rd", "clips": len(corpus.clips), "seconds_of_video": round(seconds, 2),
+           "crop": [CROP_W, CROP_H], "model_id": model.model_id, "t_combined": model.t_combined,
+           "table": table, "equal_psnr": ratios,
+           "elapsed_s": round(time.perf_counter() - started, 1)}
+    Path(args.output).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.output + ".json").write_text(json.dumps(out, indent=1) + "\n")
+    plot(out, args.output + ".png")
+    print(json.dumps(out))
+    return 0
+
+
+def plot(result: dict, path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.8), dpi=120)
+    t = result["table"]
+    styles = {"libx264": ("tab:blue", "s"), "libx265": ("tab:green", "^"), "libsvtav1": ("tab:red", "D")}
+    for name, (colour, marker) in styles.items():
+        if name in t:
+            ax.plot([q["kbps"] for q in t[name]], [q["psnr_db"] for q in t[name]], marker=marker,
+                    color=colour, label=name)
+    ax.plot([q["kbps"] for q in t["facecast"]], [q["psnr_db"] for q in t["facecast"]], marker="o",
+            color="black", linewidth=2, label="facecast (model-based)")
+    ax.axhline(t["facecast_unquantised_psnr_db"], color="black", linestyle=":", linewidth=1,
+               label="facecast, unquantised parameters")
+    # Each facecast point: how many times its rate the others need for its PSNR.
+    rows = result["equal_psnr"]
+    for i, row in enumerate(rows):
+        label = "\n".join(f"{n.replace('lib', '')} \u00d7{row[f'{n}_ratio']:g}" for n in styles
+                          if row.get(f"{n}_ratio"))
+        if label:
+            ax.annotate(label, (row["facecast_kbps"], row["psnr_db"]), textcoords="offset points",
+                        xytext=(4, -30 - 8 * (i >= len(rows) - 2)), fontsize=6.5, va="top")
+    ax.set_xscale("log")
+    ax.set_xlabel("kbit/s (bytes written, headers included)")
+    ax.set_ylabel("face-region PSNR (dB)")
+    ax.set_title(f"GRID s1, {result['clips']} held-out clips, {result['crop'][0]}x{result['crop'][1]} "
+                 f"face crop, 25 fps")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,449 @@
+"""The facecast bitstream, version 1: stream header, packets, stream file, reference decoder.
+
+This module is the reference implementation of spec/bitstream.md and is written
+to be read beside it. A stream is one ``StreamHeader`` and a sequence of
+packets; a packet holds 1 to 16 consecutive frames of parameters (pose and the
+first ``n_c`` combined weights c), the first of them intra-coded if the packet is
+an intra packet. The decoder, like PyAV's, turns one packet into a list of frames::
+
+    decoder = Decoder(header, model)          # refuses a header for another model
+    for packet in packets:
+        for frame in decoder.decode(packet):  # FrameParams(pts, pose, c)
+            ...
+
+Every malformed input raises ``BitstreamError`` whose message names the field; the
+decoder never reads or allocates on the strength of a length it has not checked.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import zlib
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+from facecast.codec import entropy
+from facecast.codec.entropy import BINS_PER_CLASS, RangeDecoder
+from facecast.codec.quantise import (MAX_OFFSET_CODE, N_CLASSES, OFFSET_UNIT, RHO, STEP_CODES,
+                                     STEP_TABLE, class_of_variance, predicted_class,
+                                     reconstruct, rice_bits)
+from facecast.errors import BitstreamError
+
+MAGIC = b"FCST"
+VERSION = 1
+N_POSE = 4
+MAX_FRAMES_PER_PACKET = 16
+MAX_PACKET_BYTES = 65535
+VALUE_LIMIT = 2.0 ** 40          # |any decoded parameter| must stay below this
+PTS_MAX_PREFIX = 40              # Exp-Golomb prefixes of pts and gaps: values below 2**41
+PTS_K = 4                        # intra pts: order-4 Exp-Golomb (9 bits to pts 79, 29 at one hour)
+Q_MAX_PREFIX = 9
+
+_FIXED = struct.Struct("<4sB16sHHBBB4B4h4BB")   # the header before the rho table: 45 bytes
+# Pose classes share a byte per component: the intra class (8..23) less 8 in the
+# high nibble, the predicted class (0..15) in the low one.
+POSE_INTRA_CLASS_MIN, POSE_CLASS_SPAN = 8, 16
+HEADER_MIN_BYTES = _FIXED.size + 4
+
+# Context layout (spec, "Contexts"): residual contexts of intra frames, then of
+# predicted frames (BINS_PER_CLASS per class), then three packet-level groups.
+CTX_INTRA = 0
+CTX_PRED = N_CLASSES * BINS_PER_CLASS
+CTX_GAP = 2 * N_CLASSES * BINS_PER_CLASS
+CTX_Q_CHANGE = CTX_GAP + 1
+CTX_FRAMES = CTX_Q_CHANGE + 1             # a 4-bit tree: 15 contexts
+N_CONTEXTS = CTX_FRAMES + 15
+_INITIAL_CONTEXTS = (entropy.class_contexts() + entropy.class_contexts()
+                     + [entropy.PROB_HALF] * (N_CONTEXTS - CTX_GAP))
+
+
+def initial_contexts() -> list[int]:
+    """Every context at its starting probability: the state an intra packet resets to."""
+    return list(_INITIAL_CONTEXTS)
+
+
+@dataclass(frozen=True, eq=False)
+class FrameParams:
+    """One frame's parameters: pts in frame periods, pose (a, b, tx, ty), c (n_c,)."""
+
+    pts: int
+    pose: np.ndarray
+    c: np.ndarray
+
+
+@dataclass(frozen=True)
+class Packet:
+    """One packet's bytes and what its first byte and payload say about it."""
+
+    data: bytes
+    seq: int
+    pts: int          # of its first frame
+    intra: bool
+    n_frames: int
+    send_pts: int | None = None   # when the encoder sends it (pts units); default its last frame's
+
+    @property
+    def send_time(self) -> int:
+        """The pts at which the packet leaves the encoder: never before its last frame."""
+        return self.pts + self.n_frames - 1 if self.send_pts is None else self.send_pts
+
+    def __bytes__(self) -> bytes:
+        return self.data
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+
+@dataclass(frozen=True)
+class StreamHeader:
+    """The stream header: what a decoder must know before the first packet (spec table)."""
+
+    model_id: str                                   # 32 hex digits
+    rate: Fraction                                  # frames per second; pts counts 1 / rate
+    c_step_code: int
+    pose_step_codes: tuple[int, int, int, int]
+    pose_origin: tuple[int, int, int, int]          # intra pose prediction, in pose steps
+    pose_intra_class: tuple[int, int, int, int]
+    pose_pred_class: tuple[int, int, int, int]
+    offset_code: int
+    rho_codes: tuple[int, ...]                      # one per coded c component: n_c of them
+    n_segments: int = 0
+
+    @property
+    def n_c(self) -> int:
+        return len(self.rho_codes)
+
+    @property
+    def size(self) -> int:
+        return HEADER_MIN_BYTES + -(-self.n_c // 4)
+
+    def to_bytes(self) -> bytes:
+        check_header_fields(self)
+        rho = bytearray(-(-self.n_c // 4))
+        for i, code in enumerate(self.rho_codes):
+            rho[i // 4] |= code << (2 * (i % 4))
+        body = _FIXED.pack(MAGIC, VERSION, bytes.fromhex(self.model_id), self.rate.numerator,
+                           self.rate.denominator, self.n_c, self.n_segments, self.c_step_code,
+                           *self.pose_step_codes, *self.pose_origin,
+                           *((i - POSE_INTRA_CLASS_MIN) << 4 | p
+                             for i, p in zip(self.pose_intra_class, self.pose_pred_class)),
+                           self.offset_code) + bytes(rho)
+        return body + struct.pack("<I", zlib.crc32(body))
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> "StreamHeader":
+        """Parse exactly one header; anything left over is an error."""
+        header, used = parse_header(data)
+        if used != len(data):
+            raise BitstreamError(f"header: {len(data) - used} bytes after the header's CRC")
+        return header
+
+
+def header_size(prefix: bytes) -> int:
+    """The whole header's size from its first ``_FIXED.size`` bytes (magic, version and n_c checked)."""
+    if len(prefix) < _FIXED.size:
+        raise BitstreamError(f"header: truncated ({len(prefix)} bytes, at least {HEADER_MIN_BYTES})")
+    if prefix[:4] != MAGIC:
+        raise BitstreamError(f"magic: {bytes(prefix[:4])!r} is not {MAGIC!r}: not a facecast stream")
+    if prefix[4] != VERSION:
+        raise BitstreamError(f"version: {prefix[4]}, this decoder reads version {VERSION}")
+    return HEADER_MIN_BYTES + -(-prefix[25] // 4)
+
+
+def parse_header(data: bytes) -> tuple[StreamHeader, int]:
+    """(header, bytes used) from the start of ``data``."""
+    data = bytes(data[:HEADER_MIN_BYTES + 64])         # the longest header there can be
+    size = header_size(data)
+    if len(data) < size:
+        raise BitstreamError(f"header: truncated ({len(data)} bytes, this one needs {size})")
+    body, (crc,) = data[:size - 4], struct.unpack("<I", data[size - 4:size])
+    if zlib.crc32(body) != crc:
+        raise BitstreamError("crc: the header's CRC-32 does not match its bytes (corrupt)")
+    f = _FIXED.unpack(body[:_FIXED.size])
+    num, den, n_c = f[3], f[4], f[5]
+    rho_bytes = body[_FIXED.size:]
+    rho = tuple((rho_bytes[i // 4] >> (2 * (i % 4))) & 3 for i in range(n_c))
+    if n_c % 4 and rho_bytes[-1] >> (2 * (n_c % 4)):
+        raise BitstreamError("rho: unused bits of the last rho byte are not zero")
+    if num == 0 or den == 0:
+        raise BitstreamError(f"rate: {num}/{den} frames per second; both must be at least 1")
+    header = StreamHeader(model_id=f[2].hex(), rate=Fraction(num, den), c_step_code=f[7],
+                          pose_step_codes=tuple(f[8:12]), pose_origin=tuple(f[12:16]),
+                          pose_intra_class=tuple(POSE_INTRA_CLASS_MIN + (b >> 4) for b in f[16:20]),
+                          pose_pred_class=tuple(b & 15 for b in f[16:20]),
+                          offset_code=f[20], rho_codes=rho, n_segments=f[6])
+    check_header_fields(header)
+    return header, size
+
+
+def _check_ints(name: str, values, lo: int, hi: int) -> None:
+    for i, v in enumerate(values):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
+            raise BitstreamError(f"{name}[{i}]: {v!r} is outside {lo}..{hi}")
+
+
+def check_header_fields(h: StreamHeader) -> None:
+    """Every field of ``h`` in its range (spec table); BitstreamError naming the first that is not."""
+    if not (isinstance(h.model_id, str) and len(h.model_id) == 32
+            and all(ch in "0123456789abcdef" for ch in h.model_id)):
+        raise BitstreamError(f"model_id: {h.model_id!r} is not 32 lowercase hex digits")
+    rate = h.rate
+    if not isinstance(rate, Fraction) or not (1 <= rate.numerator <= 65535 and 1 <= rate.denominator <= 65535):
+        raise BitstreamError(f"rate: {rate!r} must be a fraction num/den with both in 1..65535")
+    if h.n_segments != 0:
+        raise BitstreamError(f"n_segments: {h.n_segments}; version 1 streams carry no segment weights")
+    if not 0 <= h.n_c <= 255:
+        raise BitstreamError(f"n_c: {h.n_c} components; at most 255")
+    _check_ints("c_step_code", [h.c_step_code], 0, STEP_CODES - 1)
+    for name in ("pose_step_codes", "pose_origin", "pose_intra_class", "pose_pred_class"):
+        if len(getattr(h, name)) != N_POSE:
+            raise BitstreamError(f"{name}: needs {N_POSE} entries")
+    _check_ints("pose_step_codes", h.pose_step_codes, 0, STEP_CODES - 1)
+    _check_ints("pose_origin", h.pose_origin, -32768, 32767)
+    _check_ints("pose_intra_class", h.pose_intra_class, POSE_INTRA_CLASS_MIN,
+                POSE_INTRA_CLASS_MIN + POSE_CLASS_SPAN - 1)
+    _check_ints("pose_pred_class", h.pose_pred_class, 0, POSE_CLASS_SPAN - 1)
+    _check_ints("offset_code", [h.offset_code], 0, MAX_OFFSET_CODE)
+    _check_ints("rho_codes", h.rho_codes, 0, len(RHO) - 1)
+
+
+# ---------------------------------------------------------------- per-stream tables
+
+
+@dataclass(frozen=True, eq=False)
+class StreamTables:
+    """What the header and the model's variances fix for the whole stream, per component.
+
+    Components are ordered pose (4) then c (n_c), as in every packet.
+    """
+
+    header: StreamHeader
+    step_codes: np.ndarray       # (4 + n_c,) int: base step codes
+    rho: np.ndarray              # (4 + n_c,) float64 predictor coefficients
+    intra_origin: np.ndarray     # (4 + n_c,) float64: the prediction of an intra frame
+    intra_base: tuple[int, ...]  # context index of each component's class, intra frames
+    pred_base: tuple[int, ...]   # ... predicted frames
+    intra_rice: tuple[int, ...]
+    pred_rice: tuple[int, ...]
+    offset: float
+
+    @classmethod
+    def of(cls, header: StreamHeader, variances: np.ndarray) -> "StreamTables":
+        n_c = header.n_c
+        variances = np.asarray(variances, dtype=np.float64)
+        if n_c > len(variances):
+            raise BitstreamError(f"n_c: the stream codes {n_c} components, the model has {len(variances)}")
+        c_step = float(STEP_TABLE[header.c_step_code])
+        c_intra = [class_of_variance(float(v), c_step) for v in variances[:n_c]]
+        intra = list(header.pose_intra_class) + c_intra
+        pred = list(header.pose_pred_class) + [predicted_class(z, r) for z, r in
+                                               zip(c_intra, header.rho_codes)]
+        codes = np.array(list(header.pose_step_codes) + [header.c_step_code] * n_c, dtype=np.int64)
+        origin = np.zeros(N_POSE + n_c)
+        origin[:N_POSE] = np.array(header.pose_origin, dtype=np.float64) * STEP_TABLE[codes[:N_POSE]]
+        rho = np.array([1.0] * N_POSE + [RHO[r] for r in header.rho_codes])
+        return cls(header=header, step_codes=codes, rho=rho, intra_origin=origin,
+                   intra_base=tuple(CTX_INTRA + BINS_PER_CLASS * z for z in intra),
+                   pred_base=tuple(CTX_PRED + BINS_PER_CLASS * z for z in pred),
+                   intra_rice=tuple(rice_bits(z) for z in intra),
+                   pred_rice=tuple(rice_bits(z) for z in pred),
+                   offset=header.offset_code / OFFSET_UNIT)
+
+    def steps(self, q: int) -> np.ndarray:
+        """Every component's step in a packet with quantiser offset ``q``."""
+        codes = self.step_codes + q
+        if codes.min() < 0 or codes.max() >= STEP_CODES:
+            raise BitstreamError(f"q: offset {q} takes a step code outside 0..{STEP_CODES - 1}")
+        return STEP_TABLE[codes]
+
+
+def component_names(n_c: int) -> list[str]:
+    return ["pose.a", "pose.b", "pose.tx", "pose.ty"] + [f"c[{i}]" for i in range(n_c)]
+
+
+# ---------------------------------------------------------------- the reference decoder
+
+
+@dataclass
+class _State:
+    """What a predicted packet decodes from: the state its predecessor left."""
+
+    contexts: list[int]
+    previous: np.ndarray       # the last frame's reconstruction, pose then c
+    last_pts: int
+    q: int
+    next_seq: int
+
+
+class Decoder:
+    """Packets in, frames out, for one stream of one model.
+
+    ``model`` is anything with ``model_id`` and ``combined_variances`` (a Model).
+    After a rejected or lost packet the decoder discards predicted packets until
+    the next intra packet, each with a BitstreamError saying so.
+    """
+
+    def __init__(self, header: StreamHeader | bytes, model) -> None:
+        if not isinstance(header, StreamHeader):
+            header = StreamHeader.from_bytes(header)
+        if header.model_id != model.model_id:
+            raise BitstreamError(f"model_id: the stream is for model {header.model_id}, "
+                                 f"this decoder holds model {model.model_id}")
+        self.header = header
+        self.tables = StreamTables.of(header, model.combined_variances)
+        self.names = component_names(header.n_c)
+        self._state: _State | None = None
+
+    @property
+    def synchronised(self) -> bool:
+        """True once an intra packet has been decoded and no packet since was lost or bad."""
+        return self._state is not None
+
+    def decode(self, packet: bytes | Packet | None) -> list[FrameParams]:
+        """The frames of one packet. ``None`` (PyAV's flush) returns no frames."""
+        if packet is None:
+            return []
+        data = bytes(packet)
+        state, self._state = self._state, None       # any error below leaves it unsynchronised
+        frames, self._state = self._decode(data, state)
+        return frames
+
+    def _decode(self, data: bytes, state: _State | None) -> tuple[list[FrameParams], _State]:
+        if not data:
+            raise BitstreamError("packet: empty")
+        if len(data) > MAX_PACKET_BYTES:
+            raise BitstreamError(f"packet: {len(data)} bytes, at most {MAX_PACKET_BYTES}")
+        intra, seq = bool(data[0] >> 7), data[0] & 0x7F
+        if not intra:
+            if state is None:
+                raise BitstreamError(f"intra: packet {seq} is predicted and the decoder has no "
+                                     "state to predict from; waiting for an intra packet")
+            if seq != state.next_seq:
+                lost = (seq - state.next_seq) % 128
+                raise BitstreamError(f"seq: expected {state.next_seq}, got {seq} ({lost} packets "
+                                     "lost or out of order); waiting for an intra packet")
+        t = self.tables
+        dec = RangeDecoder(data, 1, len(data))
+        if intra:
+            probs = initial_contexts()
+            pts = entropy.decode_exp_golomb_k(dec, PTS_K, PTS_MAX_PREFIX, "pts")
+            q = entropy.decode_signed(dec, Q_MAX_PREFIX, "q")
+            previous = t.intra_origin
+        else:
+            probs = state.contexts                    # the state is consumed, not shared
+            gap = 0
+            if dec.bit(probs, CTX_GAP):
+                gap = 1 + entropy.decode_exp_golomb(dec, PTS_MAX_PREFIX, "gap")
+            pts = state.last_pts + 1 + gap
+            q = state.q
+            if dec.bit(probs, CTX_Q_CHANGE):
+                q += entropy.decode_signed(dec, Q_MAX_PREFIX, "q")
+            previous = state.previous
+        n_frames = entropy.decode_tree(dec, probs, CTX_FRAMES, 4) + 1
+        steps = t.steps(q)
+        frames = []
+        for f in range(n_frames):
+            first_intra = intra and f == 0
+            base = t.intra_base if first_intra else t.pred_base
+            rice = t.intra_rice if first_intra else t.pred_rice
+            v = np.array([entropy.decode_residual(dec, probs, base[j], rice[j], name)
+                          for j, name in enumerate(self.names)], dtype=np.int64)
+            predicted = t.intra_origin if first_intra else t.rho * previous
+            previous = reconstruct(predicted, v, steps, t.offset)
+            if not np.all(np.abs(previous) < VALUE_LIMIT):
+                j = int(np.argmax(~(np.abs(previous) < VALUE_LIMIT)))
+                raise BitstreamError(f"{self.names[j]}: frame {pts + f} decodes to "
+                                     f"{previous[j]!r}, outside +-2**40")
+            frames.append(FrameParams(pts + f, previous[:N_POSE].copy(), previous[N_POSE:].copy()))
+        dec.finish(1)
+        return frames, _State(probs, previous, pts + n_frames - 1, q, (seq + 1) % 128)
+
+
+# ---------------------------------------------------------------- the stream file
+
+
+def _uvarint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte, n = n & 0x7F, n >> 7
+        out.append(byte | (0x80 if n else 0))
+        if not n:
+            return bytes(out)
+
+
+def stream_bytes(header: StreamHeader, packets) -> bytes:
+    """A stream file's bytes: the header, then each packet after its LEB128 length."""
+    out = bytearray(header.to_bytes())
+    for p in packets:
+        data = bytes(p)
+        if not 1 <= len(data) <= MAX_PACKET_BYTES:
+            raise BitstreamError(f"packet: {len(data)} bytes; a stream file holds 1..{MAX_PACKET_BYTES}")
+        out += _uvarint(len(data)) + data
+    return bytes(out)
+
+
+def write_stream(path: str | os.PathLike, header: StreamHeader, packets) -> int:
+    """Write a stream file (atomically); returns its size in bytes."""
+    path = Path(path)
+    data = stream_bytes(header, packets)
+    tmp = path.with_name(path.name + ".part")
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise BitstreamError(f"{path}: cannot write stream: {exc.strerror or exc}") from None
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return len(data)
+
+
+def split_stream(data: bytes, where: str = "stream") -> tuple[StreamHeader, list[bytes]]:
+    """(header, packets) of a stream file's bytes; errors name ``where``."""
+    try:
+        header, pos = parse_header(data)
+    except BitstreamError as exc:
+        raise BitstreamError(f"{where}: {exc}") from None
+    packets = []
+    n = len(data)
+    while pos < n:
+        length, shift, start = 0, 0, pos
+        while True:
+            if pos >= n:
+                raise BitstreamError(f"{where}: packet {len(packets)}: length truncated at byte {start}")
+            byte = data[pos]
+            pos += 1
+            length |= (byte & 0x7F) << shift
+            shift += 7
+            if not byte & 0x80:
+                break
+            if shift >= 21:
+                raise BitstreamError(f"{where}: packet {len(packets)}: length field longer than 3 bytes")
+        if not 1 <= length <= MAX_PACKET_BYTES:
+            raise BitstreamError(f"{where}: packet {len(packets)}: length {length}, must be 1..{MAX_PACKET_BYTES}")
+        if pos + length > n:
+            raise BitstreamError(f"{where}: packet {len(packets)}: {length} bytes promised, "
+                                 f"{n - pos} left in the file (truncated)")
+        packets.append(bytes(data[pos:pos + length]))
+        pos += length
+    return header, packets
+
+
+def read_stream(path: str | os.PathLike) -> tuple[StreamHeader, list[bytes]]:
+    """(header, packets) of a stream file."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise BitstreamError(f"{path}: cannot read stream: {exc.strerror or exc}") from None
+    return split_stream(data, str(path))
+
+
+__all__ = ["MAGIC", "VERSION", "N_POSE", "MAX_FRAMES_PER_PACKET", "MAX_PACKET_BYTES",
+           "FrameParams", "Packet", "StreamHeader", "StreamTables", "Decoder",
+           "parse_header", "header_size", "initial_contexts", "stream_bytes", "write_stream",
+           "split_stream", "read_stream", "component_names"]

@@ -1,0 +1,200 @@
+"""The codec model: a compact variant of a model file for senders and receivers (under 4 MB).
+
+A full model file keeps the appearance PCA's modes P_a (3N x t_a, float32: 42 MB
+on GRID) because building and analysis need them. Encoding and decoding need
+only equation (2) folded: the appearance basis ``P_a Q_a`` (3N x t, t the kept
+combined components) and the shape basis. Stored in float16 (11 significant
+bits; each entry is about 1/sqrt(3N), so the rendered error is hundredths of a
+grey level) that is 3 MB for GRID's 9,682 pixels and 52 components. Projection
+needs no more, because ``c = Q_s^T W_s b_s + (P_a Q_a)^T (g - a_mean)``.
+
+The container is spec/model.md's, with meta ``format = "facecast-codec-model"``.
+Its arrays (beyond the model's reference and shape arrays, and combined_variances):
+
+| array | dtype | shape | meaning |
+|---|---|---|---|
+| `appearance_basis` | `<f2` | (3N, t) | P_a Q_a, equation (2)'s folded appearance basis |
+| `appearance_mean` | `<f4` | (3N,) | a_mean |
+| `shape_combined` | `<f8` | (t_s, t) | Q_s |
+| `training_poses` | `<f4` | (n, 4) | optional, as in the model file (rate control's pose statistics) |
+
+Meta ``source_model_id`` names the full model it came from. It is a model of its
+own: its id is its own content hash, and streams made with it name it.
+
+``load_compact`` returns a ``Model`` in which the appearance "modes" are the
+folded basis and the combined modes are ``[Q_s; I]``: the same equation (2), so
+``project``, ``instance`` and ``render`` work unchanged. (``Model`` documents its
+combined modes as orthonormal; no operation relies on it, but a cleaner change,
+which this issue may not make, would give ``Model`` an optional folded form and
+let ``codec/modelio.load_model`` read both formats, dispatching on meta
+``format``: see benchmarks/codec_notes.md.)
+
+    python -m facecast.codec.compact MODEL -o CODEC_MODEL [--components N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+from facecast.codec.model import Model
+from facecast.codec.modelfile import read_model_file, write_model_file
+from facecast.codec.warp import make_reference_frame
+from facecast.errors import FacecastError, ModelError, ModelFileError
+
+FORMAT = "facecast-codec-model"
+CONTENT_VERSION = 1
+
+ARRAYS = {
+    "mean_shape": ("<f8", 2),
+    "shape_modes": ("<f8", 2),
+    "shape_variances": ("<f8", 1),
+    "shape_combined": ("<f8", 2),
+    "reference_points": ("<f8", 2),
+    "triangles": ("<i4", 2),
+    "pixels": ("<u2", 2),
+    "pixel_triangles": ("<u2", 1),
+    "appearance_mean": ("<f4", 1),
+    "appearance_basis": ("<f2", 2),
+    "combined_variances": ("<f8", 1),
+}
+
+
+def compact_arrays(model: Model, components: int | None = None) -> tuple[dict, dict]:
+    """(meta, arrays) of the codec model of ``model``, keeping its first ``components`` c."""
+    t = model.t_combined if components is None else components
+    if not 1 <= t <= model.t_combined:
+        raise ModelError(f"components: {t}, the model has 1..{model.t_combined}")
+    if model.reference.n_pixels >= 65536 or len(model.reference.triangles) >= 65536:
+        raise ModelError("the codec model stores pixels and their triangles as uint16: "
+                         f"{model.reference.n_pixels} pixels is too many")
+    ts = model.t_shape
+    q = model.combined_modes[:, :t]
+    basis = model.appearance_modes.astype(np.float64) @ q[ts:]
+    if np.abs(basis).max() >= 65504:
+        raise ModelError("appearance basis out of float16 range")
+    meta = dict(model.meta)
+    meta.update(format=FORMAT, content_version=CONTENT_VERSION, shape_weight=float(model.shape_weight),
+                source_model_id=model.model_id, components=t)
+    arrays = {
+        "mean_shape": model.mean_shape.astype("<f8"),
+        "shape_modes": model.shape_modes.astype("<f8"),
+        "shape_variances": model.shape_variances.astype("<f8"),
+        "shape_combined": np.ascontiguousarray(q[:ts]).astype("<f8"),
+        "reference_points": model.reference.points.astype("<f8"),
+        "triangles": model.reference.triangles.astype("<i4"),
+        "pixels": model.reference.pixels.astype("<u2"),
+        "pixel_triangles": model.reference.tri_index.astype("<u2"),
+        "appearance_mean": model.appearance_mean.astype("<f4"),
+        "appearance_basis": basis.astype("<f2"),
+        "combined_variances": model.combined_variances[:t].astype("<f8"),
+    }
+    if model.training_poses is not None:
+        arrays["training_poses"] = model.training_poses.astype("<f4")
+        arrays["training_frames"] = model.training_frames.astype("<i4")
+    return meta, arrays
+
+
+def save_compact(model: Model, path: str | os.PathLike, components: int | None = None) -> str:
+    """Write the codec model of ``model``; returns its id."""
+    meta, arrays = compact_arrays(model, components)
+    return write_model_file(path, meta, arrays)
+
+
+def _check(cond: bool, path, what: str) -> None:
+    if not cond:
+        raise ModelFileError(f"{path}: not a consistent facecast codec model: {what}")
+
+
+def load_compact(path: str | os.PathLike) -> Model:
+    """Read a codec model as a ``Model`` (see the module docstring for its form)."""
+    meta, a, model_id = read_model_file(path, expect=ARRAYS)
+    _check(meta.get("format") == FORMAT, path, f"meta 'format' is {meta.get('format')!r}")
+    _check(meta.get("content_version") == CONTENT_VERSION, path, "unknown content version")
+    w_s = meta.get("shape_weight")
+    _check(isinstance(w_s, float) and w_s > 0 and np.isfinite(w_s), path, "meta 'shape_weight'")
+    p = a["mean_shape"].shape[0]
+    ts = a["shape_modes"].shape[1]
+    n = len(a["pixels"])
+    basis = a["appearance_basis"]
+    t = basis.shape[1]
+    _check(a["mean_shape"].shape == (p, 2) and p >= 3, path, "mean_shape must be (p, 2)")
+    _check(a["shape_modes"].shape[0] == 2 * p and a["shape_variances"].shape == (ts,), path,
+           "shape_modes and shape_variances disagree")
+    _check(a["shape_combined"].shape == (ts, t), path, "shape_combined must be (t_s, t)")
+    _check(a["reference_points"].shape == (p, 2), path, "reference_points must be (p, 2)")
+    tri = a["triangles"]
+    _check(tri.ndim == 2 and tri.shape[1] == 3 and len(tri) > 0 and bool(np.all((tri >= 0) & (tri < p))),
+           path, "triangles must be (T, 3) indices of landmarks")
+    _check(a["pixels"].shape == (n, 2) and n > 0, path, "pixels must be (N, 2)")
+    _check(a["pixel_triangles"].shape == (n,) and bool(np.all(a["pixel_triangles"] < len(tri))), path,
+           "pixel_triangles must name triangles")
+    _check(basis.shape == (3 * n, t) and t >= 1 and a["appearance_mean"].shape == (3 * n,), path,
+           "appearance_basis must be (3N, t) and appearance_mean (3N,)")
+    _check(a["combined_variances"].shape == (t,), path, "combined_variances must be (t,)")
+    for name, arr in a.items():
+        if arr.dtype.kind == "f":
+            _check(bool(np.all(np.isfinite(arr))), path, f"{name} holds NaN or infinity")
+    ref_pts = a["reference_points"]
+    _check(bool(np.all(a["pixels"].max(axis=0) < np.ceil(ref_pts.max(axis=0)) + 2)), path,
+           "pixels lie outside the reference shape")
+    try:
+        ref = make_reference_frame(ref_pts, tri, a["pixels"].astype(np.int32),
+                                   a["pixel_triangles"].astype(np.int32))
+    except ValueError as exc:
+        raise ModelFileError(f"{path}: reference frame: {exc}") from None
+    poses = a.get("training_poses")
+    frames = a.get("training_frames")
+    if poses is not None:
+        _check(frames is not None and poses.shape[1:] == (4,) and frames.shape == (len(poses), 2), path,
+               "training_poses (n, 4) and training_frames (n, 2) must come together")
+    # Equation (2) unchanged: appearance "modes" P_a Q_a, combined modes [Q_s; I].
+    combined = np.concatenate([a["shape_combined"], np.eye(t)], axis=0)
+    return Model(
+        mean_shape=np.array(a["mean_shape"]), shape_modes=np.array(a["shape_modes"]),
+        shape_variances=np.array(a["shape_variances"]), reference=ref,
+        appearance_mean=np.array(a["appearance_mean"]),
+        appearance_modes=basis.astype(np.float32),
+        appearance_variances=np.array(a["combined_variances"]), shape_weight=w_s,
+        combined_modes=combined, combined_variances=np.array(a["combined_variances"]),
+        meta=meta, model_id=model_id,
+        training_poses=None if poses is None else poses.astype(np.float64),
+        training_frames=None if frames is None else np.array(frames))
+
+
+def load_any_model(path: str | os.PathLike) -> Model:
+    """A full model file or a codec model, whichever ``path`` holds."""
+    from facecast.codec.modelio import load_model
+    try:
+        return load_model(path)
+    except ModelFileError as first:
+        try:
+            return load_compact(path)
+        except ModelFileError as second:
+            if "meta 'format'" in str(second):
+                raise first from None              # neither: the full model's complaint
+            raise
+
+
+def main(argv: list[str] | None = None) -> int:
+    from facecast.codec.modelio import load_model
+
+    ap = argparse.ArgumentParser(prog="python -m facecast.codec.compact", description=__doc__.split("\n")[0])
+    ap.add_argument("model")
+    ap.add_argument("-o", "--output", required=True)
+    ap.add_argument("--components", type=int, default=None, help="keep the first N c (default all)")
+    args = ap.parse_args(argv)
+    try:
+        model_id = save_compact(load_model(args.model), args.output, args.components)
+    except FacecastError as exc:
+        print(f"facecast: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{args.output}: codec model {model_id}, {os.path.getsize(args.output)} bytes", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,323 @@
+"""The encoder: frames of parameters in, packets out, in the manner of PyAV.
+
+    encoder = Encoder(settings)               # settings: ratecontrol.plan_stream(...)
+    header = encoder.header                   # send or write this first
+    for frame in frames:                      # FrameParams(pts, pose, c)
+        for packet in encoder.encode(frame):  # zero or more packets per frame
+            ...
+    for packet in encoder.encode(None):       # flush
+        ...
+
+Frames are buffered into packets of up to ``frames_per_packet`` consecutive
+frames; a packet ends early at an intra frame (every ``intra_interval`` frames),
+at a gap in pts, or at the flush. The encoder never changes its input.
+
+Rate: if ``settings.budget_bytes`` is set, no sliding second ever holds more
+stream-file bytes than that. Packets count at their send time (``Packet.send_time``:
+the pts of their last frame, or, for a stream's short last packet, one packet
+period after the packet before, as a paced sender would send it); the header
+counts at ``header_time``, as far ahead of the first frame as the target rate
+takes to carry it (a header sent at the first frame would otherwise crowd out
+the first second's packets: 53 of 62 bytes at 0.5 kbit/s). A packet that would break the budget is re-encoded
+with coarser steps; an intra frame that still does not fit is postponed (the
+packet is coded predicted and the next one is intra); then the packet is sent
+as "hold the last frame" (all residuals zero); only if even that does not fit
+is it dropped (its frames are lost; the next packet codes the pts gap).
+A ``q_schedule`` (ratecontrol.fit_windows) can coarsen chosen packets in advance,
+which is how a two-pass encoder spreads that cost instead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from facecast.codec import entropy
+from facecast.codec.bitstream import (CTX_FRAMES, CTX_GAP, CTX_Q_CHANGE, MAX_FRAMES_PER_PACKET,
+                                      N_POSE, PTS_K, VALUE_LIMIT, FrameParams, Packet, StreamHeader,
+                                      StreamTables, component_names, initial_contexts)
+from facecast.codec.quantise import STEP_CODES, reconstruct
+from facecast.errors import BitstreamError
+
+INDEX_LIMIT = 1 << 20        # the encoder clips quantised residuals to this magnitude
+# Coarser retries of a packet that would break the rate budget, in eighth-octaves
+# of step (1 = a step 9 % larger, 8 = twice as large), before holding and then dropping.
+RETRY_Q_STEPS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32)
+
+
+@dataclass(frozen=True, eq=False)
+class EncoderSettings:
+    """Everything an encoder needs: the normative header plus its own choices."""
+
+    header: StreamHeader
+    variances: np.ndarray              # the model's combined variances (the decoder derives classes from them)
+    intra_interval: int = 13           # frames from one intra frame to the next (0.52 s at 25 fps)
+    frames_per_packet: int = 5
+    rounding: float = 0.35             # index = floor(|r| + offset + rounding): < 0.5 is a dead zone
+    # Rate-distortion optimised quantisation: if > 0, each index is chosen among the
+    # nearest and the next one towards zero by 12 (r - reconstruction)**2 + rdo * bits,
+    # r in steps. Under water-filling every component's step makes 12 r**2 the
+    # distortion in units of the water level, so one multiplier serves them all.
+    rdo: float = 0.0
+    budget_bytes: int | None = None    # stream-file bytes allowed in any sliding second
+    meta: dict = field(default_factory=dict)   # the plan that chose these (informative)
+
+    def __post_init__(self):
+        if not 1 <= self.frames_per_packet <= MAX_FRAMES_PER_PACKET:
+            raise BitstreamError(f"frames_per_packet: {self.frames_per_packet}, "
+                                 f"must be 1..{MAX_FRAMES_PER_PACKET}")
+        if self.intra_interval < 1:
+            raise BitstreamError(f"intra_interval: {self.intra_interval}, must be at least 1 frame")
+        if not 0.0 <= self.rounding <= 1.0:
+            raise BitstreamError(f"rounding: {self.rounding}, must be in [0, 1]")
+        if not self.rdo >= 0.0:
+            raise BitstreamError(f"rdo: {self.rdo}, must be >= 0")
+
+
+@dataclass
+class _CoderState:
+    contexts: list[int]
+    previous: np.ndarray
+    last_pts: int
+    q: int
+
+
+def stream_file_bytes(packet_bytes: int) -> int:
+    """What a packet of this size takes in a stream file: its LEB128 length and itself."""
+    return packet_bytes + (1 if packet_bytes < 128 else 2 if packet_bytes < 16384 else 3)
+
+
+class Encoder:
+    """Frames in, packets out, for one stream (see the module docstring)."""
+
+    def __init__(self, settings: EncoderSettings, q_schedule: dict[int, int] | None = None) -> None:
+        self.settings = settings
+        # An encoder's own choice per packet: a coarser step (q offset, eighth-octaves)
+        # for the packet starting at a given pts, e.g. from ratecontrol.fit_windows.
+        self.q_schedule = dict(q_schedule or {})
+        self.header = settings.header
+        self.tables = StreamTables.of(settings.header, settings.variances)
+        self.n_c = settings.header.n_c
+        self.names = component_names(self.n_c)
+        self.rate = float(settings.header.rate)
+        self._state: _CoderState | None = None       # None: the next packet must be intra
+        self._buffer: list[tuple[int, np.ndarray]] = []
+        self._buffer_intra = False
+        self._last_intra_pts: int | None = None       # of the last intra packet sent
+        self._last_input_pts: int | None = None
+        self._last_send_pts: int | None = None
+        self._seq = 0
+        self._sent: list[tuple[float, int]] = []        # (send time s, stream-file bytes)
+        self.header_bytes = len(settings.header.to_bytes())
+        # When the header is sent, in seconds: ahead of the first frame by the time the
+        # target rate takes to carry it, as a sender on a channel of that rate must.
+        self.header_time: float | None = None
+        if settings.budget_bytes is not None and settings.budget_bytes < self.header_bytes:
+            raise BitstreamError(f"budget_bytes: {settings.budget_bytes} bytes a second cannot carry "
+                                 f"the {self.header_bytes}-byte stream header; raise the rate")
+        self.reconstructions: dict[int, np.ndarray] = {}   # pts -> what a decoder will output
+        self.stats = {"packets": 0, "frames": 0, "bytes": 0, "retries": 0, "holds": 0, "intra_postponed": 0,
+                      "dropped_frames": 0}
+
+    # ------------------------------------------------------------ the PyAV-style interface
+
+    def encode(self, frame: FrameParams | None) -> list[Packet]:
+        """Take one frame (or ``None`` to flush); return the packets that are complete."""
+        if frame is None:
+            return self._flush(final=True)
+        pts, values = self._check_frame(frame)
+        out = []
+        if self._buffer and (pts != self._buffer[-1][0] + 1
+                             or (not self._buffer_intra and self._intra_due(pts))):
+            out += self._flush()           # a packet holds consecutive frames and one intra frame
+        if not self._buffer:
+            # No state (the start, or a dropped intra packet): this packet must be intra.
+            self._buffer_intra = self._state is None or self._intra_due(pts)
+        self._buffer.append((pts, values))
+        if len(self._buffer) == self.settings.frames_per_packet:
+            out += self._flush()
+        return out
+
+    def _intra_due(self, pts: int) -> bool:
+        return self._last_intra_pts is None or pts - self._last_intra_pts >= self.settings.intra_interval
+
+    def _check_frame(self, frame: FrameParams) -> tuple[int, np.ndarray]:
+        pts = frame.pts
+        if isinstance(pts, bool) or not isinstance(pts, (int, np.integer)) or pts < 0:
+            raise BitstreamError(f"frame.pts: {pts!r} must be a whole number >= 0")
+        pts = int(pts)
+        if self._last_input_pts is not None and pts <= self._last_input_pts:
+            raise BitstreamError(f"frame.pts: {pts} after {self._last_input_pts}; pts must increase")
+        pose = np.array(frame.pose, dtype=np.float64).ravel()
+        c = np.array(frame.c, dtype=np.float64).ravel()
+        if pose.shape != (N_POSE,):
+            raise BitstreamError(f"frame.pose: expected {N_POSE} values, got {pose.size}")
+        values = np.zeros(N_POSE + self.n_c)
+        values[:N_POSE] = pose
+        values[N_POSE:N_POSE + min(len(c), self.n_c)] = c[:self.n_c]
+        if not np.all(np.abs(values) < VALUE_LIMIT / 2):
+            raise BitstreamError(f"frame {pts}: parameters must be finite and below 2**39")
+        self._last_input_pts = pts
+        return pts, values
+
+    # ------------------------------------------------------------ packets
+
+    def _flush(self, final: bool = False) -> list[Packet]:
+        if not self._buffer:
+            return []
+        frames, intra = self._buffer, self._buffer_intra
+        self._buffer = []
+        send_pts = frames[-1][0]
+        if final and self._last_send_pts is not None:
+            # The stream's last packet is short; sending it at the usual cadence
+            # rather than early keeps it out of the second its predecessors fill.
+            send_pts = max(send_pts, self._last_send_pts + self.settings.frames_per_packet)
+        packet = self._emit(frames, intra, send_pts)
+        return [packet] if packet is not None else []
+
+    def _window_used(self, send_time: float) -> int:
+        """Stream-file bytes already sent in the second ending at ``send_time``."""
+        used = sum(b for s, b in self._sent if s > send_time - 1.0 + 1e-9)
+        return used
+
+    def _emit(self, frames: list[tuple[int, np.ndarray]], intra: bool, send_pts: int) -> Packet | None:
+        s = self.settings
+        send_time = send_pts / self.rate
+        if self.header_time is None:
+            lead = self.header_bytes / s.budget_bytes if s.budget_bytes else 0.0
+            self.header_time = frames[0][0] / self.rate - lead
+            self._sent.append((self.header_time, self.header_bytes))
+        allowed = None
+        if s.budget_bytes is not None:
+            allowed = s.budget_bytes - self._window_used(send_time)
+        # Coarser steps first; an intra frame that cannot fit is postponed (the
+        # packet is coded predicted, and the next one is intra); then hold; then drop.
+        q_max = STEP_CODES - 1 - int(self.tables.step_codes.max())   # the coarsest q there is
+        q0 = min(self.q_schedule.get(frames[0][0], 0), q_max)
+        plain = sorted({min(q0 + dq, q_max) for dq in (0, *RETRY_Q_STEPS)})
+        if intra and self._state is not None:
+            attempts = ([(True, dq, False) for dq in plain] + [(False, dq, False) for dq in plain]
+                        + [(False, q0, True), (False, plain[-1], True)])
+        else:
+            attempts = ([(intra, dq, False) for dq in plain]
+                        + [(intra, q0, True), (intra, plain[-1], True)])
+        for n, (as_intra, dq, hold) in enumerate(attempts):
+            data, state, recon = self._encode_packet(frames, as_intra, dq, hold)
+            if allowed is None or stream_file_bytes(len(data)) <= allowed:
+                self.stats["retries"] += int(n > 0 and not hold)
+                self.stats["holds"] += int(hold)
+                self.stats["intra_postponed"] += int(intra and not as_intra)
+                break
+        else:
+            self.stats["dropped_frames"] += len(frames)
+            return None
+        intra = as_intra
+        if intra:
+            self._last_intra_pts = frames[0][0]
+        self._state = state
+        for (pts, _), r in zip(frames, recon):
+            self.reconstructions[pts] = r
+        self._sent.append((send_time, stream_file_bytes(len(data))))
+        self._sent = [(t, b) for t, b in self._sent if t > send_time - 1.0 - 1e-9]
+        packet = Packet(data=data, seq=self._seq, pts=frames[0][0], intra=intra, n_frames=len(frames),
+                        send_pts=send_pts)
+        self._last_send_pts = send_pts
+        self._seq = (self._seq + 1) % 128
+        self.stats["packets"] += 1
+        self.stats["frames"] += len(frames)
+        self.stats["bytes"] += len(data)
+        return packet
+
+    def _rdo(self, enc, probs, base, rice, r, v, offset):
+        """Choose each index by rate and distortion, coding it at once (its contexts adapt in turn)."""
+        mu = self.settings.rdo
+        out = v.copy()
+        for j, (rj, vj) in enumerate(zip(r.tolist(), v.tolist())):
+            vj = _rdo_choose(probs, base[j], rice[j], rj, vj, offset, mu)
+            out[j] = vj
+            entropy.encode_residual(enc, probs, base[j], rice[j], vj)
+        return out
+
+    def _encode_packet(self, frames, intra: bool, dq: int, hold: bool):
+        """(bytes, state after, reconstructions) of ``frames``; the encoder's state is untouched."""
+        t, s = self.tables, self.settings
+        state = self._state
+        enc = entropy.RangeEncoder()
+        enc.out.append((0x80 if intra else 0) | self._seq)
+        first_pts = frames[0][0]
+        if intra:
+            probs = initial_contexts()
+            q = dq
+            entropy.encode_exp_golomb_k(enc, first_pts, PTS_K)
+            entropy.encode_signed(enc, q)
+            previous = t.intra_origin
+        else:
+            probs = list(state.contexts)
+            gap = first_pts - state.last_pts - 1
+            enc.bit(probs, CTX_GAP, int(gap > 0))
+            if gap > 0:
+                entropy.encode_exp_golomb(enc, gap - 1)
+            q = dq
+            enc.bit(probs, CTX_Q_CHANGE, int(q != state.q))
+            if q != state.q:
+                entropy.encode_signed(enc, q - state.q)
+            previous = state.previous
+        entropy.encode_tree(enc, probs, CTX_FRAMES, len(frames) - 1, 4)
+        steps = t.steps(q)
+        offset = t.offset
+        recon = []
+        for f, (_, x) in enumerate(frames):
+            first_intra = intra and f == 0
+            base = t.intra_base if first_intra else t.pred_base
+            rice = t.intra_rice if first_intra else t.pred_rice
+            predicted = t.intra_origin if first_intra else t.rho * previous
+            if hold and not first_intra:
+                v = np.zeros(len(x), dtype=np.int64)
+            else:
+                r = (x - predicted) / steps
+                rounding = 0.5 if s.rdo > 0 else s.rounding
+                v = (np.sign(r) * np.floor(np.abs(r) + offset + rounding)).astype(np.int64)
+                np.clip(v, -INDEX_LIMIT, INDEX_LIMIT, out=v)
+                if s.rdo > 0:
+                    v = self._rdo(enc, probs, base, rice, r, v, offset)
+            if s.rdo <= 0 or hold:
+                for j, vj in enumerate(v.tolist()):
+                    entropy.encode_residual(enc, probs, base[j], rice[j], vj)
+            previous = reconstruct(predicted, v, steps, offset)
+            recon.append(previous)
+        data = enc.finish()
+        return data, _CoderState(probs, previous, frames[-1][0], q), recon
+
+
+def _rdo_choose(probs, base, k, r: float, v: int, offset: float, mu: float) -> int:
+    """The index among v and its neighbour towards zero with the smaller D + mu * bits."""
+    if v == 0:
+        return 0
+    towards = v - 1 if v > 0 else v + 1
+    best, best_cost = v, None
+    for cand in (v, towards):
+        recon = 0.0 if cand == 0 else cand - (offset if cand > 0 else -offset)
+        cost = 12.0 * (r - recon) ** 2 + mu * entropy.residual_bits(probs, base, k, cand)
+        if best_cost is None or cost < best_cost:
+            best, best_cost = cand, cost
+    return best
+
+
+def encode_all(settings: EncoderSettings, frames,
+               q_schedule: dict[int, int] | None = None) -> tuple[Encoder, list[Packet]]:
+    """Encode a whole sequence of FrameParams, flushed; (encoder, packets)."""
+    encoder = Encoder(settings, q_schedule)
+    packets = []
+    for frame in frames:
+        packets += encoder.encode(frame)
+    packets += encoder.encode(None)
+    return encoder, packets
+
+
+def frames_of(pose: np.ndarray, c: np.ndarray, first_pts: int = 0) -> list[FrameParams]:
+    """FrameParams for arrays pose (n, 4) and c (n, t), pts counting from ``first_pts``."""
+    return [FrameParams(first_pts + i, pose[i], c[i]) for i in range(len(pose))]
+
+
+__all__ = ["Encoder", "EncoderSettings", "encode_all", "frames_of", "stream_file_bytes"]

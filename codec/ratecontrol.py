@@ -1,0 +1,537 @@
+"""Rate control: a target in kbit/s becomes the kept components and the step sizes.
+
+The allocation is reverse water-filling (Cover and Thomas, section 10.3.3): with
+component j costing ``w_j`` units of face-region pixel MSE per unit of squared
+error, and variance ``s_j``, the distortion that minimises the rate is
+``D_j = min(theta, w_j s_j) / w_j``. So a component is kept only if
+``w_j s_j > theta``, and every kept one gets the step of a uniform quantiser
+with that distortion, ``step_j = sqrt(12 theta / w_j)``. In c, Cootes' shape
+weight makes the space nearly isotropic (one unit of any weight costs about the
+same pixel error), so all c components share one step and the kept ones are a
+prefix of c; the four pose components get steps of their own.
+
+The water level ``theta`` is then found by bisection: with a sample of the
+parameters to be sent (a clip, or training clips), by encoding the sample and
+counting the stream-file bytes it takes, header included; without one, from the
+entropy of uniformly quantised Gaussians. ``rd_bound`` gives the Gaussian
+rate-distortion bound the result is compared against.
+
+References
+----------
+T. M. Cover and J. A. Thomas, "Elements of Information Theory", 2nd ed., Wiley
+2006, section 10.3.3 (parallel Gaussian sources, reverse water-filling).
+H. Gish and J. N. Pierce, "Asymptotically efficient quantizing", IEEE Trans.
+Inf. Theory 14(5), 1968 (uniform quantiser plus entropy coding: 1.53 dB, 0.254
+bit a component above R(D) at high rate).
+T. F. Cootes, G. J. Edwards and C. J. Taylor, "Active appearance models", IEEE
+PAMI 23(6), 2001 (the shape weight W_s).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from fractions import Fraction
+
+import numpy as np
+
+from facecast.codec.bitstream import N_POSE, FrameParams, StreamHeader
+from facecast.codec.encoder import EncoderSettings, encode_all, stream_file_bytes
+from facecast.codec.quantise import (OFFSET_UNIT, RHO, STEP_TABLE, class_of_spread,
+                                     nearest_step_code)
+from facecast.errors import BitstreamError
+
+# Without a sample, c predictors default to GRID's measured profile: the first few
+# components (slow head and jaw motion) drift, the rest are nearly white at 25 fps.
+DEFAULT_RHO_CODES = (3, 3, 3, 2, 2, 2, 2, 2, 1, 1)
+DEFAULT_RHO_CODE = 1
+DEFAULT_OFFSET_CODE = 4            # reconstruct nonzero indices 1/16 step nearer zero
+DEFAULT_RDO = 1.5                  # the encoder's RD multiplier (about 2 ln 2 in theory, tuned)
+RATE_MARGIN = 0.995                # aim this far below the target: a two-pass plan measures its rate exactly
+
+
+@dataclass(frozen=True, eq=False)
+class Sequence:
+    """Parameters of one clip: pose (n, 4) and c (n, t), at ``pts`` (default 0..n-1).
+
+    ``duration`` is the clip's length in frame periods (default: to its last pts),
+    which the rate is measured over.
+    """
+
+    pose: np.ndarray
+    c: np.ndarray
+    pts: np.ndarray | None = None
+    duration: int | None = None
+
+    def frames(self) -> list[FrameParams]:
+        pts = range(len(self.pose)) if self.pts is None else [int(p) for p in self.pts]
+        return [FrameParams(p, self.pose[i], self.c[i]) for i, p in enumerate(pts)]
+
+    @property
+    def n_periods(self) -> int:
+        if self.duration is not None:
+            return self.duration
+        return len(self.pose) if self.pts is None else int(self.pts[-1]) + 1
+
+
+# ---------------------------------------------------------------- what an error costs
+
+
+_SENSITIVITY_CACHE: dict[str, np.ndarray] = {}
+
+
+def sensitivities(model, n_faces: int = 2, seed: int = 0) -> np.ndarray:
+    """Face-region pixel MSE per unit squared error: (pose a, b, tx, ty, shared c weight).
+
+    Measured on the model alone: faces drawn from the model (its mean, then
+    random c at 0.7 of its standard deviations) rendered onto grey at the pose
+    that places the reference shape at its own scale; each parameter moved by
+    +-epsilon; the mean squared change over the face region (the landmarks' hull
+    shrunk by 3 px, as facecast.evaluate defines it) over epsilon**2.
+
+    Pose moves are small (half a pixel for tx, ty; 1 % of the scale for a, b):
+    on GRID this gives tx 27 and ty 46 per pixel**2, within 10 % of the same
+    measure on real frames. c moves are two standard deviations of every third
+    component, averaged into one weight: smaller moves drown in the texture's
+    8-bit rounding. It comes out near 0.65 / (3 N) rather than the 1 / (3 N) an
+    orthonormal basis over 3N values suggests, because warping the texture into
+    the image smooths it; 0.6 / (3 N) is also what a search for the best PSNR at
+    1 and 2 kbit/s on GRID found.
+    """
+    key = f"{model.model_id}:{n_faces}:{seed}"
+    if key in _SENSITIVITY_CACHE:
+        return _SENSITIVITY_CACHE[key].copy()
+    from facecast.codec.model import render
+    from facecast.codec.procrustes import align_similarity
+    from facecast.evaluate import hull_mask
+
+    pad = 8
+    h, w = model.reference.size
+    canvas = np.full((h + 2 * pad, w + 2 * pad, 3), 128, dtype=np.uint8)
+    pose = align_similarity(model.mean_shape, model.reference.points + pad)
+    sd = np.sqrt(model.combined_variances)
+    rng = np.random.default_rng(seed)
+    faces = [np.zeros_like(sd)] + [rng.standard_normal(len(sd)) * sd * 0.7 for _ in range(n_faces - 1)]
+    scale = float(np.hypot(pose[0], pose[1]))
+    moves = [(j, 0.01 * scale if j < 2 else 0.5) for j in range(N_POSE)]
+    moves += [(N_POSE + i, 2.0 * sd[i]) for i in range(0, len(sd), 3)]
+    measured = {j: 0.0 for j, _ in moves}
+    for c in faces:
+        base = render(model, pose, c, canvas).astype(np.float64)
+        mask = hull_mask(model.renderer.landmarks(pose, c), canvas.shape[:2], -3)
+        for j, eps in moves:
+            for sign in (1.0, -1.0):
+                p, cc = pose.copy(), c.copy()
+                if j < N_POSE:
+                    p[j] += sign * eps
+                else:
+                    cc[j - N_POSE] += sign * eps
+                moved = render(model, p, cc, canvas).astype(np.float64)
+                measured[j] += ((moved - base) ** 2)[mask].mean() / eps ** 2 / (2 * len(faces))
+    out = np.array([measured[j] for j in range(N_POSE)]
+                   + [np.mean([measured[j] for j, _ in moves[N_POSE:]])])
+    _SENSITIVITY_CACHE[key] = out
+    return out.copy()
+
+
+def distortion_weights(model) -> np.ndarray:
+    """The weights water-filling uses, (4 + t,): pose's own and one shared by all of c.
+
+    One weight for c because Cootes' shape weight makes c space nearly isotropic
+    (a unit of any weight costs about the same pixel error); so every kept c
+    component gets the same step and the kept ones are a prefix of c.
+    """
+    s = sensitivities(model)
+    return np.concatenate([s[:N_POSE], np.full(model.t_combined, s[N_POSE])])
+
+
+# ---------------------------------------------------------------- water-filling and the bound
+
+
+def water_level(weighted_variances: np.ndarray, distortion: float) -> float:
+    """theta with sum_j min(theta, v_j) = distortion (reverse water-filling)."""
+    v = np.sort(np.asarray(weighted_variances, dtype=np.float64))
+    if distortion >= v.sum():
+        return float(v[-1])
+    lo, hi = 0.0, float(v[-1])
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if np.minimum(mid, v).sum() > distortion:
+            hi = mid
+        else:
+            lo = mid
+    return lo
+
+
+def rd_bound(weighted_variances: np.ndarray, distortion: float) -> float:
+    """R(D) in bits per frame of independent Gaussian components of these variances.
+
+    ``weighted_variances`` and ``distortion`` in the same units (here face-region MSE).
+    """
+    v = np.asarray(weighted_variances, dtype=np.float64)
+    theta = water_level(v, distortion)
+    return float(0.5 * np.log2(np.maximum(v / max(theta, 1e-300), 1.0)).sum())
+
+
+# ---------------------------------------------------------------- statistics of the parameters
+
+
+def pose_statistics(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mean, standard deviation, frame-to-frame standard deviation) of the training poses."""
+    poses = model.training_poses
+    if poses is None or len(poses) < 2:
+        # A model without them: a still face at the reference placement.
+        from facecast.codec.procrustes import align_similarity
+        pose = align_similarity(model.mean_shape, model.reference.points)
+        return pose, np.array([5.0, 5.0, 5.0, 5.0]), np.array([1.0, 1.0, 0.3, 0.3])
+    refs = model.training_frames
+    follows = (refs[1:, 0] == refs[:-1, 0]) & (refs[1:, 1] == refs[:-1, 1] + 1)
+    diffs = np.diff(poses, axis=0)[follows]
+    diff_sd = diffs.std(axis=0) if len(diffs) > 1 else poses.std(axis=0)
+    return poses.mean(axis=0), poses.std(axis=0), diff_sd
+
+
+def fit_rho_codes(sample: list[Sequence], n_c: int) -> tuple[int, ...]:
+    """Each c component's predictor: the RHO minimising the sample's prediction error."""
+    codes = []
+    for i in range(n_c):
+        cur = np.concatenate([s.c[1:, i] for s in sample if len(s.c) > 1])
+        prev = np.concatenate([s.c[:-1, i] for s in sample if len(s.c) > 1])
+        err = [float(((cur - r * prev) ** 2).sum()) for r in RHO]
+        codes.append(int(np.argmin(err)))
+    return tuple(codes)
+
+
+# ---------------------------------------------------------------- the plan
+
+
+@dataclass(frozen=True)
+class Allocation:
+    """Water-filling at one level: what is kept and with which steps."""
+
+    theta: float
+    n_c: int
+    c_step_code: int
+    pose_step_codes: tuple[int, int, int, int]
+    distortion: float             # predicted face-region MSE added by quantisation
+
+
+def allocate(weights: np.ndarray, variances: np.ndarray, theta: float) -> Allocation:
+    """Reverse water-filling at level ``theta`` (pose always kept)."""
+    wv = weights * variances
+    kept_c = wv[N_POSE:] > theta
+    n_c = int(np.argmin(kept_c)) if not kept_c.all() else len(kept_c)
+    c_step = math.sqrt(12.0 * theta / weights[N_POSE])
+    pose_steps = [math.sqrt(12.0 * theta / w) for w in weights[:N_POSE]]
+    distortion = float(np.minimum(theta, wv[:N_POSE]).sum() + theta * n_c + wv[N_POSE + n_c:].sum())
+    return Allocation(theta, n_c, nearest_step_code(c_step),
+                      tuple(nearest_step_code(s) for s in pose_steps), distortion)
+
+
+def make_settings(model, allocation: Allocation, rate: Fraction, pose_mean, pose_sd, pose_diff_sd,
+                  rho_codes, intra_interval: int, frames_per_packet: int, rounding: float,
+                  offset_code: int, budget_bytes: int | None, meta: dict) -> EncoderSettings:
+    if not model.model_id:
+        raise BitstreamError("model_id: the model has none; a stream names its model by the id "
+                             "save_model gives it, so save (or load) the model first")
+    pose_steps = STEP_TABLE[list(allocation.pose_step_codes)]
+    origin = tuple(int(np.clip(np.round(m / s), -32768, 32767)) for m, s in zip(pose_mean, pose_steps))
+    header = StreamHeader(
+        model_id=model.model_id, rate=rate, c_step_code=allocation.c_step_code,
+        pose_step_codes=allocation.pose_step_codes, pose_origin=origin,
+        pose_intra_class=tuple(int(np.clip(class_of_spread(float(s) / st), 8, 23))
+                               for s, st in zip(pose_sd, pose_steps)),
+        pose_pred_class=tuple(min(class_of_spread(float(s) / st), 15)
+                              for s, st in zip(pose_diff_sd, pose_steps)),
+        offset_code=offset_code, rho_codes=tuple(rho_codes[:allocation.n_c]))
+    return EncoderSettings(header=header, variances=np.asarray(model.combined_variances),
+                           intra_interval=intra_interval, frames_per_packet=frames_per_packet,
+                           rounding=rounding, budget_bytes=budget_bytes, meta=meta)
+
+
+def measure_sample(settings: EncoderSettings, sample: list[Sequence],
+                   weights: np.ndarray) -> tuple[float, float]:
+    """(kbit/s, weighted distortion per frame) of the sample, one stream per sequence.
+
+    The rate counts stream-file bytes, headers and lengths included, over the
+    sequences' durations; the distortion is the weighted squared error of the
+    encoder's reconstructions (what the decoder will output), in face-region MSE.
+    """
+    total_bytes, periods, sse, n = 0, 0, 0.0, 0
+    for seq in sample:
+        encoder, packets = encode_all(settings, seq.frames())
+        total_bytes += encoder.header_bytes + sum(stream_file_bytes(len(p.data)) for p in packets)
+        periods += seq.n_periods
+        x = np.concatenate([seq.pose, seq.c], axis=1)
+        for frame, row in zip(seq.frames(), x):
+            r = encoder.reconstructions.get(frame.pts)
+            if r is not None:
+                err = row.copy()
+                err[:len(r)] -= r
+                sse += float((weights * err ** 2).sum())
+                n += 1
+    kbps = 8.0 * total_bytes * float(settings.header.rate) / max(periods, 1) / 1000.0
+    return kbps, sse / max(n, 1)
+
+
+def plan_stream(model, kbps: float, rate: Fraction | float = 25, sample: list[Sequence] | None = None,
+                intra_seconds: float = 0.5, frames_per_packet: int | None = None,
+                rounding: float = 0.35, offset_code: int = DEFAULT_OFFSET_CODE,
+                hold_rate: bool = True, rdo: float = DEFAULT_RDO) -> EncoderSettings:
+    """Encoder settings for ``kbps`` (stream-file kbit/s, header included).
+
+    Parameters
+    ----------
+    sample : sequences like those to be sent. With one, predictors and pose
+        statistics come from it and the water level is set by encoding it; this
+        is a two-pass encoder when the sample is the input itself. Without one,
+        the model's training poses and a Gaussian rate model are used.
+    intra_seconds : the interval between intra frames (default 0.5 s).
+    frames_per_packet : latency against overhead; default ``intra_interval``
+        frames up to 16, i.e. one packet per intra period.
+    hold_rate : enforce the budget over every sliding second (encoder.Encoder).
+    rdo : the encoder's rate-distortion multiplier (0: a plain dead zone of
+        ``rounding`` instead). Either is the plan's fine rate control.
+    """
+    if not kbps > 0:
+        raise ValueError(f"kbps: {kbps!r}, must be positive")
+    rate = Fraction(rate).limit_denominator(1001)
+    fps = float(rate)
+    intra_interval = max(1, int(intra_seconds * fps + 0.5))
+    if frames_per_packet is None:
+        frames_per_packet = min(intra_interval, 16)
+    weights = distortion_weights(model)
+    t = model.t_combined
+    if sample:
+        poses = np.concatenate([s.pose for s in sample])
+        diffs = np.concatenate([np.diff(s.pose, axis=0) for s in sample if len(s.pose) > 1] or
+                               [np.zeros((1, N_POSE))])
+        pose_mean, pose_sd = poses.mean(axis=0), poses.std(axis=0) + 1e-9
+        pose_diff_sd = diffs.std(axis=0) + 1e-9
+        rho_codes = fit_rho_codes(sample, t)
+    else:
+        pose_mean, pose_sd, pose_diff_sd = pose_statistics(model)
+        rho_codes = tuple(DEFAULT_RHO_CODES[i] if i < len(DEFAULT_RHO_CODES) else DEFAULT_RHO_CODE
+                          for i in range(t))
+    variances = np.concatenate([pose_sd ** 2, model.combined_variances])
+    budget = int(kbps * 1000 / 8) if hold_rate else None
+    target = kbps * RATE_MARGIN
+
+    # The fine rate control, f in [0, 1] (more bits as f grows): the RDO multiplier
+    # from 4x to 1/4x its default, or the dead-zone rounding from 0.1 to 0.5.
+    def knobs(f: float) -> tuple[float, float]:
+        if rdo > 0:
+            return rounding, rdo * 4.0 ** (1.0 - 2.0 * f)
+        return 0.1 + 0.4 * f, 0.0
+
+    f0 = 0.5 if rdo > 0 else (rounding - 0.1) / 0.4
+
+    def settings_at(theta: float, f: float, budget_bytes=budget) -> EncoderSettings:
+        alloc = allocate(weights, variances, theta)
+        rnd, mu = knobs(f)
+        meta = {"kbps_target": kbps, "theta": theta, "n_c": alloc.n_c, "rounding": rnd, "rdo": mu,
+                "predicted_distortion_mse": alloc.distortion}
+        s = make_settings(model, alloc, rate, pose_mean, pose_sd, pose_diff_sd, rho_codes,
+                          intra_interval, frames_per_packet, rnd, offset_code, budget_bytes, meta)
+        return EncoderSettings(**{**s.__dict__, "rdo": mu})
+
+    def measure(theta: float, f: float) -> tuple[float, float]:
+        """(kbps, weighted distortion) of the plan, without the limiter."""
+        s = settings_at(theta, f, None)
+        if sample:
+            return measure_sample(s, sample, weights)
+        return gaussian_kbps(s, weights, variances, pose_diff_sd), s.meta["predicted_distortion_mse"]
+
+    # 1. The water level, by bisection of log(theta): rate falls as theta rises.
+    wv = weights * variances
+    lo, hi = math.log(wv.max() * 1e-7), math.log(wv.max() * 4)
+    if measure(math.exp(hi), f0)[0] <= target:
+        for _ in range(20):
+            mid = 0.5 * (lo + hi)
+            if measure(math.exp(mid), f0)[0] > target:
+                lo = mid
+            else:
+                hi = mid
+    theta = math.exp(hi)
+    # 2. Steps come in eighth-octaves, so rate moves in jumps of several per cent;
+    # the fine control fills the gap. Try this level with more bits from it and the
+    # next finer level with fewer, and keep whichever distorts less.
+    candidates = [(theta, f0, 1.0), (theta * 2 ** -0.25, 0.0, f0)]
+    best = None
+    for th, f_lo, f_hi in candidates:
+        if measure(th, f_lo)[0] > target:
+            continue
+        for _ in range(7):
+            mid = 0.5 * (f_lo + f_hi)
+            if measure(th, mid)[0] > target:
+                f_hi = mid
+            else:
+                f_lo = mid
+        k, d = measure(th, f_lo)
+        if best is None or d < best[3]:
+            best = (th, f_lo, k, d)
+    if best is None:
+        best = (theta, f0) + measure(theta, f0)
+    settings = settings_at(best[0], best[1])
+    settings.meta["kbps_planned"] = round(best[2], 4)
+    settings.meta["distortion_planned_mse"] = round(best[3], 4)
+    settings.meta["rd_bound_kbps"] = round(rd_bound(wv, best[3]) * fps / 1000, 4)
+    return settings
+
+
+# ---------------------------------------------------------------- the Gaussian rate model
+
+
+def quantised_gaussian_bits(spread: float, rounding: float, offset: float) -> float:
+    """Entropy (bits) of a Gaussian of standard deviation ``spread`` steps through the encoder's quantiser."""
+    if spread <= 0:
+        return 0.0
+    from scipy.stats import norm
+    n = np.arange(1, int(8 * spread + 10))
+    # |index| >= n  <=>  |r| >= n - offset - rounding
+    edges = np.maximum(n - offset - rounding, 0.0)
+    tail = 2 * norm.sf(edges / spread)
+    p0 = 1 - tail[0]
+    pn = (tail - np.append(tail[1:], 0.0)) / 2           # each sign
+    p = np.concatenate([[p0], pn, pn])
+    p = p[p > 1e-15]
+    return float(-(p * np.log2(p)).sum())
+
+
+def gaussian_kbps(settings: EncoderSettings, weights, variances, pose_diff_sd) -> float:
+    """The rate model without a sample: intra and predicted residuals as Gaussians."""
+    h = settings.header
+    fps = float(h.rate)
+    steps = STEP_TABLE[[*h.pose_step_codes] + [h.c_step_code] * h.n_c]
+    sd = np.sqrt(variances[:N_POSE + h.n_c])
+    rho = np.array([1.0] * N_POSE + [RHO[r] for r in h.rho_codes])
+    innovation = sd * np.sqrt(np.maximum(1 - rho ** 2, 0.04))
+    innovation[:N_POSE] = pose_diff_sd
+    offset = h.offset_code / OFFSET_UNIT
+    intra = sum(quantised_gaussian_bits(s / st, settings.rounding, offset) for s, st in zip(sd, steps))
+    pred = sum(quantised_gaussian_bits(s / st, settings.rounding, offset) for s, st in zip(innovation, steps))
+    p = 1.0 / settings.intra_interval
+    bits_per_frame = p * intra + (1 - p) * pred
+    packets_per_second = fps / settings.frames_per_packet
+    return (bits_per_frame * fps + packets_per_second * 8 * 2.5) / 1000.0
+
+
+# ---------------------------------------------------------------- checking a stream's rate
+
+
+def window_bytes(header_bytes: int, packets, rate: Fraction | float,
+                 header_time: float | None = None) -> list[int]:
+    """Stream-file bytes in the second ending at each packet's send time.
+
+    The header counts as sent at ``header_time`` seconds (the encoder's
+    ``header_time``; default the first packet's pts).
+    """
+    fps = float(rate)
+    times = [p.send_time / fps for p in packets]
+    sizes = [stream_file_bytes(len(p.data)) for p in packets]
+    if header_time is None:
+        header_time = packets[0].pts / fps if packets else 0.0
+    start = header_time
+    out = []
+    for k, t in enumerate(times):
+        used = sum(b for s, b in zip(times[:k + 1], sizes[:k + 1]) if s > t - 1.0 + 1e-9)
+        if start > t - 1.0 + 1e-9:
+            used += header_bytes
+        out.append(used)
+    return out
+
+
+
+# ---------------------------------------------------------------- two-pass: fitting every second
+
+
+def fit_windows(settings: EncoderSettings, sequence: Sequence, max_rounds: int = 400) -> dict[int, int]:
+    """A q schedule under which no sliding second of ``sequence``'s stream exceeds the budget.
+
+    Two-pass rate control for a sequence known in advance: encode, find the first
+    second over budget, coarsen by one eighth-octave of step the packet in it
+    whose step is finest so far (the largest, of equals), and repeat. Spreading
+    the coarsening keeps quality even within the second, which for a fixed
+    number of bits is what minimises the error (the live encoder's limiter sees
+    only the packet in hand, and must coarsen, hold or drop that one).
+    """
+    budget = settings.budget_bytes
+    schedule: dict[int, int] = {}
+    if budget is None:
+        return schedule
+    free = EncoderSettings(**{**settings.__dict__, "budget_bytes": None})
+    frames = sequence.frames()
+    fps = float(settings.header.rate)
+    for _ in range(max_rounds):
+        encoder, packets = encode_all(free, frames, schedule)
+        windows = window_bytes(encoder.header_bytes, packets, settings.header.rate, encoder.header_time)
+        over = [k for k, b in enumerate(windows) if b > budget]
+        if not over:
+            break
+        end = packets[over[0]].send_time / fps
+        inside = [p for p in packets[:over[0] + 1] if p.send_time / fps > end - 1.0 + 1e-9]
+        pick = min(inside, key=lambda p: (schedule.get(p.pts, 0), -len(p.data)))
+        schedule[pick.pts] = schedule.get(pick.pts, 0) + 1
+    return schedule
+
+
+def _fitted_rate(settings: EncoderSettings, sequence: Sequence,
+                 schedule: dict[int, int]) -> tuple[float, bool]:
+    """(kbit/s, every second within budget) of ``sequence`` under a q schedule."""
+    free = EncoderSettings(**{**settings.__dict__, "budget_bytes": None})
+    encoder, packets = encode_all(free, sequence.frames(), schedule)
+    total = encoder.header_bytes + sum(stream_file_bytes(len(p.data)) for p in packets)
+    fits = settings.budget_bytes is None or \
+        max(window_bytes(encoder.header_bytes, packets, settings.header.rate, encoder.header_time),
+            default=0) <= settings.budget_bytes
+    return 8.0 * total * float(settings.header.rate) / sequence.n_periods / 1000.0, fits
+
+
+def plan_two_pass(model, kbps: float, sequence: Sequence, rate: Fraction | float = 25,
+                  **plan_options) -> tuple[EncoderSettings, dict[int, int]]:
+    """(settings, q schedule) for encoding ``sequence`` itself at ``kbps``.
+
+    The plan is made from the sequence (its average rate on target); the q
+    schedule then fits every sliding second into the budget, which leaves the
+    average below target; so the steps are made finer an eighth-octave at a time
+    (refitting each time) and then the RDO multiplier lowered (keeping the
+    schedule) while the stream stays on target and within every second's budget.
+    """
+    settings = plan_stream(model, kbps, rate, sample=[sequence], **plan_options)
+    if settings.budget_bytes is None:
+        return settings, {}
+    target = kbps * RATE_MARGIN
+    best = (settings, fit_windows(settings, sequence))
+    h = settings.header
+    for finer in range(1, 4):
+        if min(h.c_step_code, *h.pose_step_codes) - finer < 0:
+            break
+        header = StreamHeader(**{**h.__dict__, "c_step_code": h.c_step_code - finer,
+                                 "pose_step_codes": tuple(q - finer for q in h.pose_step_codes)})
+        candidate = EncoderSettings(**{**settings.__dict__, "header": header,
+                                       "meta": dict(settings.meta)})
+        schedule = fit_windows(candidate, sequence)
+        if _fitted_rate(candidate, sequence, schedule)[0] > target:
+            break
+        best = (candidate, schedule)
+    s, schedule = best
+    if s.rdo > 0:
+        lo, hi = s.rdo / 4, s.rdo            # lower multiplier, more bits
+        for _ in range(6):
+            mid = (lo * hi) ** 0.5
+            k, fits = _fitted_rate(EncoderSettings(**{**s.__dict__, "rdo": mid}), sequence, schedule)
+            if k <= target and fits:
+                hi = mid
+            else:
+                lo = mid
+        s = EncoderSettings(**{**s.__dict__, "rdo": hi})
+        s.meta["rdo"] = hi
+    s.meta["kbps_fitted"] = round(_fitted_rate(s, sequence, schedule)[0], 4)
+    s.meta["q_schedule_sum"] = int(sum(schedule.values()))
+    return s, schedule
+
+
+__all__ = ["Sequence", "sensitivities", "distortion_weights", "water_level", "rd_bound",
+           "pose_statistics", "fit_rho_codes", "Allocation", "allocate", "plan_stream",
+           "measure_sample", "gaussian_kbps", "quantised_gaussian_bits", "window_bytes",
+           "fit_windows", "plan_two_pass"]

@@ -1,0 +1,199 @@
+"""Measuring the codec on a corpus: rate from the bytes written, PSNR of the decoded frames.
+
+For every clip: project each frame with its corpus landmarks (``project``); plan
+the stream (two-pass by default: the clip is its own sample, and every sliding
+second is fitted into the budget; or one plan from training clips for all, with
+the live limiter); encode; write the stream file's bytes; decode those bytes with
+the reference decoder; render the decoded and the unquantised parameters; pool
+face-region errors against the original frames exactly as ``facecast eval
+reconstruct`` does (facecast.evaluate: the frame's own landmarks' hull shrunk by
+3 px). The rendered face is composited onto the original frame, as in ``eval
+reconstruct``, so both PSNRs measure the face alone and compare with it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from facecast.codec.bitstream import Decoder, FrameParams, split_stream, stream_bytes
+from facecast.codec.encoder import encode_all
+from facecast.codec.model import Model, project, render
+from facecast.codec.ratecontrol import (Sequence, distortion_weights, fit_rho_codes, plan_stream,
+                                        plan_two_pass, rd_bound, window_bytes)
+from facecast.codec.quantise import RHO
+from facecast.corpus import Clip, Corpus, iter_labelled_frames, read_landmarks
+from facecast.errors import CorpusError
+from facecast.evaluate import ErrorPool
+
+
+@dataclass(frozen=True, eq=False)
+class ClipParams:
+    """One clip's frames (kept for rendering), landmarks and parameters."""
+
+    clip: Clip
+    images: list[np.ndarray]
+    landmarks: list[np.ndarray]
+    sequence: Sequence          # pts = frame index; frames without landmarks are gaps
+
+
+def held_out_corpus(model: Model, corpus: Corpus, limit: int | None = None) -> Corpus:
+    """The clips of ``corpus`` the model was not trained on (by name), the first ``limit``."""
+    trained = set(model.meta.get("clips", []))
+    clips = tuple(c for c in corpus.clips if c.name not in trained)[:limit]
+    if not clips:
+        raise CorpusError(f"{corpus.root}: no held-out clips; the model was trained on all "
+                          f"{len(trained)} clips it names")
+    return Corpus(corpus.root, clips)
+
+
+def clip_params(model: Model, corpus: Corpus, keep_images: bool = True):
+    """Yield a ClipParams per clip of ``corpus``, one clip in memory at a time."""
+    for clip in corpus.clips:
+        images, lms, poses, cs, pts = [], [], [], [], []
+        for _name, index, image, landmarks in iter_labelled_frames(Corpus(corpus.root, (clip,)),
+                                                                    progress=False):
+            pose, c = project(model, image, landmarks)
+            poses.append(pose)
+            cs.append(c)
+            pts.append(index)
+            lms.append(landmarks)
+            if keep_images:
+                images.append(image)
+        if poses:
+            yield ClipParams(clip, images, lms, Sequence(np.array(poses), np.array(cs), np.array(pts),
+                                                         len(read_landmarks(clip))))
+
+
+def rd_bounds(model: Model, seq: Sequence, distortion: float) -> tuple[float, float]:
+    """(memoryless, first-order) Gaussian R(D) in bits per frame of ``seq`` at ``distortion``.
+
+    Memoryless: independent Gaussian components with the clip's variances (the
+    bound the issue names). First-order: with each c component's variance
+    replaced by that of its innovation under the best RHO predictor and pose by
+    its frame-to-frame change, the bound for a coder that predicts from the
+    previous frame as this one does (but sends no side information).
+    """
+    w = distortion_weights(model)
+    x = np.concatenate([seq.pose, seq.c], axis=1)
+    marginal = np.concatenate([seq.pose.var(axis=0), (seq.c ** 2).mean(axis=0)])
+    codes = fit_rho_codes([seq], model.t_combined)
+    rho = np.array([1.0] * 4 + [RHO[r] for r in codes])
+    innovation = ((x[1:] - rho * x[:-1]) ** 2).mean(axis=0) if len(x) > 1 else marginal
+    return rd_bound(w * marginal, distortion), rd_bound(w * innovation, distortion)
+
+
+def eval_codec(model: Model, corpus: Corpus, kbps: float, held_out: bool = True,
+               clips: int | None = None, plan: str = "two-pass",
+               training_sample: list[Sequence] | None = None, intra_seconds: float = 0.5,
+               frames_per_packet: int | None = None, render_frames: bool = True) -> dict:
+    """Encode every clip at ``kbps``, decode, and measure (the figures of ``facecast eval codec``).
+
+    plan : "two-pass" plans each clip from itself and fits every second into the
+        budget; "training" plans once from ``training_sample`` (sequences of
+        training clips) for every clip and relies on the live limiter.
+    """
+    corpus = held_out_corpus(model, corpus, clips) if held_out else \
+        Corpus(corpus.root, corpus.clips[:clips])
+    if plan not in ("two-pass", "training"):
+        raise ValueError(f"plan: {plan!r}, expected 'two-pass' or 'training'")
+    shared = None
+    if plan == "training":
+        if not training_sample:
+            raise ValueError("plan 'training' needs a training_sample")
+        shared = plan_stream(model, kbps, 25, sample=training_sample, intra_seconds=intra_seconds,
+                             frames_per_packet=frames_per_packet)
+    weights = distortion_weights(model)
+    coded, plain = ErrorPool(), ErrorPool()
+    total_bytes = header_bytes = periods = frames = n_clips = dropped = 0
+    worst_second, n_c, enc_seconds, dec_seconds = 0.0, [], 0.0, 0.0
+    sse, bound_bits, innovation_bits = 0.0, 0.0, 0.0
+    fps = 25.0
+    for item in clip_params(model, corpus, keep_images=render_frames):
+        seq = item.sequence
+        if shared is None:
+            settings, schedule = plan_two_pass(model, kbps, seq, intra_seconds=intra_seconds,
+                                               frames_per_packet=frames_per_packet)
+        else:
+            settings, schedule = shared, {}
+        fps = float(settings.header.rate)
+        start = time.perf_counter()
+        encoder, packets = encode_all(settings, seq.frames(), schedule)
+        enc_seconds += time.perf_counter() - start
+        data = stream_bytes(settings.header, packets)          # what a stream file holds
+        header, packet_bytes = split_stream(data)
+        decoder = Decoder(header, model)
+        start = time.perf_counter()
+        decoded = {f.pts: f for p in packet_bytes for f in decoder.decode(p)}
+        dec_seconds += time.perf_counter() - start
+        worst_second = max([worst_second] + [8 * b / 1000 for b in
+                                             window_bytes(encoder.header_bytes, packets, fps, encoder.header_time)])
+        x = np.concatenate([seq.pose, seq.c], axis=1)
+        clip_sse, last = 0.0, None
+        for i, frame in enumerate(seq.frames()):
+            f = decoded.get(frame.pts, last)          # a dropped frame shows the last one decoded
+            dropped += frame.pts not in decoded
+            last = f
+            if f is not None:
+                xq = np.concatenate([f.pose, f.c, np.zeros(model.t_combined - len(f.c))])
+                clip_sse += float((weights * (x[i] - xq) ** 2).sum())
+            if render_frames:
+                image, lm = item.images[i], item.landmarks[i]
+                plain.add(image, render(model, seq.pose[i], seq.c[i], image), lm)
+                if f is not None:
+                    coded.add(image, render(model, f.pose, f.c, image), lm)
+        memoryless, first_order = rd_bounds(model, seq, clip_sse / len(x))
+        bound_bits += memoryless * len(x)
+        innovation_bits += first_order * len(x)
+        sse += clip_sse
+        total_bytes += len(data)
+        header_bytes += encoder.header_bytes
+        periods += seq.n_periods
+        frames += len(x)
+        n_clips += 1
+        n_c.append(settings.header.n_c)
+    if frames == 0:
+        raise CorpusError(f"{corpus.root}: no frame with landmarks to encode")
+    duration = periods / fps
+    out = {
+        "frames": frames,
+        "clips": n_clips,
+        "kbps_target": kbps,
+        "kbps": round(8 * total_bytes / duration / 1000, 4),
+        "psnr_db": round(coded.psnr("face"), 3) if render_frames else None,
+        "psnr_unquantised_db": round(plain.psnr("face"), 3) if render_frames else None,
+        "psnr_loss_db": round(plain.psnr("face") - coded.psnr("face"), 3) if render_frames else None,
+        "mouth_psnr_db": round(coded.psnr("mouth"), 3) if render_frames else None,
+        "eyes_psnr_db": round(coded.psnr("eyes"), 3) if render_frames else None,
+        "bytes": total_bytes,
+        "header_bytes": header_bytes,
+        "duration_s": round(duration, 3),
+        "max_kbps_any_second": round(worst_second, 4),
+        "n_c_mean": round(float(np.mean(n_c)), 2),
+        "dropped_frames": int(dropped),
+        "weighted_distortion_mse": round(sse / frames, 4),
+        "rd_bound_kbps": round(bound_bits / duration / 1000, 4),
+        "rd_bound_first_order_kbps": round(innovation_bits / duration / 1000, 4),
+        "plan": plan,
+        "encode_fps": round(frames / enc_seconds, 1) if enc_seconds else None,
+        "decode_fps": round(frames / dec_seconds, 1) if dec_seconds else None,
+        "model_id": model.model_id,
+        "t_combined": model.t_combined,
+    }
+    out["rd_gap_kbps"] = round(out["kbps"] - out["rd_bound_kbps"], 4)
+    return out
+
+
+def training_sample(model: Model, corpus: Corpus, n_clips: int = 10) -> list[Sequence]:
+    """Parameters of the first ``n_clips`` clips the model was trained on (for a one-pass plan)."""
+    trained = set(model.meta.get("clips", []))
+    clips = tuple(c for c in corpus.clips if c.name in trained)[:n_clips]
+    if not clips:
+        raise CorpusError(f"{corpus.root}: none of the model's training clips is here")
+    return [p.sequence for p in clip_params(model, Corpus(corpus.root, clips), keep_images=False)]
+
+
+__all__ = ["ClipParams", "held_out_corpus", "clip_params", "rd_bounds", "eval_codec",
+           "training_sample", "FrameParams"]

@@ -1,0 +1,198 @@
+"""Write the bitstream test vectors beside this script (spec/bitstream.md, "Test vectors").
+
+    python spec/vectors/make_vectors.py        # rewrites spec/vectors/*.bin, *.json, stream.fcs
+
+A model of a small synthetic talker (2 clips of 12 frames) is built on the spot;
+the vectors record what a decoder needs of it (model id, combined variances), so
+the tests need neither the model nor a build. One stream exercises intra and
+predicted packets, a pts gap, a quantiser change and several frames per packet;
+``invalid.json`` holds inputs a decoder must reject, each with the field its
+error must name. The script checks every vector against the reference decoder
+before writing it.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import sys
+import tempfile
+import zlib
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from facecast.codec import entropy
+from facecast.codec.bitstream import (Decoder, FrameParams, StreamHeader, split_stream,
+                                      stream_bytes)
+from facecast.codec.build import build_model
+from facecast.codec.encoder import encode_all
+from facecast.codec.model import project
+from facecast.codec.modelio import load_model, save_model
+from facecast.codec.ratecontrol import plan_stream, Sequence
+from facecast.corpus import iter_labelled_frames, open_corpus
+from facecast.errors import BitstreamError
+from facecast.synthetic import write_synthetic_corpus
+
+HERE = Path(__file__).resolve().parent
+
+
+def synthetic_model_and_params():
+    with tempfile.TemporaryDirectory() as tmp:
+        root = write_synthetic_corpus(Path(tmp) / "corpus", n_clips=2, n_frames=12, progress=False)
+        corpus = open_corpus(root)
+        built, _ = build_model(corpus, variance=0.99, progress=False)
+        save_model(built, Path(tmp) / "model.fcm")           # the id is the file's hash
+        model = load_model(Path(tmp) / "model.fcm")
+        model_id = model.model_id
+        params = [project(model, image, lm) for _, _, image, lm in
+                  iter_labelled_frames(corpus, progress=False)]
+    pose = np.array([p for p, _ in params])
+    c = np.array([c for _, c in params])
+    return SimpleNamespace(model_id=model_id, combined_variances=np.array(model.combined_variances),
+                           t_combined=model.t_combined, model=model), pose, c
+
+
+def frames_dict(frames: list[FrameParams]) -> list[dict]:
+    return [{"pts": f.pts, "pose": [float(x) for x in f.pose], "c": [float(x) for x in f.c]}
+            for f in frames]
+
+
+def header_with(header: bytes, offset: int, value: bytes) -> bytes:
+    """The header with bytes replaced at ``offset`` and its CRC recomputed."""
+    body = bytearray(header[:-4])
+    body[offset:offset + len(value)] = value
+    return bytes(body) + struct.pack("<I", zlib.crc32(bytes(body)))
+
+
+def crafted_intra_packet(tables, q: int, first_values: list[int], pts: int = 0) -> bytes:
+    """An intra packet of one frame with the given residual indices, written by hand."""
+    from facecast.codec.bitstream import CTX_FRAMES, PTS_K, initial_contexts
+    enc = entropy.RangeEncoder()
+    enc.out.append(0x80)
+    probs = initial_contexts()
+    entropy.encode_exp_golomb_k(enc, pts, PTS_K)
+    entropy.encode_signed(enc, q)
+    entropy.encode_tree(enc, probs, CTX_FRAMES, 0, 4)
+    for j, v in enumerate(first_values):
+        entropy.encode_residual(enc, probs, tables.intra_base[j], tables.intra_rice[j], v)
+    return enc.finish()
+
+
+def main() -> int:
+    key, pose, c = synthetic_model_and_params()
+    # Frames 0..23 with frame 9 missing (a pts gap inside a run of predicted packets).
+    keep = [i for i in range(len(pose)) if i != 9]
+    seq = Sequence(pose[keep], c[keep], np.array(keep))
+    settings = plan_stream(key.model, 6.0, 25, sample=[seq], intra_seconds=0.24,
+                           frames_per_packet=4, hold_rate=False)
+    q_schedule = {4: 2}                    # the predicted packet at pts 4 changes q
+    encoder, packets = encode_all(settings, seq.frames(), q_schedule)
+    header = settings.header.to_bytes()
+    decoder = Decoder(header, key)
+    expected = []
+    for k, p in enumerate(packets):
+        frames = decoder.decode(p.data)
+        for f in frames:
+            assert np.array_equal(np.concatenate([f.pose, f.c]), encoder.reconstructions[f.pts])
+        expected.append({"file": f"packet-{k:03d}.bin", "seq": p.seq, "intra": p.intra,
+                         "frames": frames_dict(frames)})
+    assert any(not p.intra for p in packets) and any(p.intra for p in packets)
+
+    for old in HERE.glob("packet-*.bin"):
+        old.unlink()
+    (HERE / "header.bin").write_bytes(header)
+    for k, p in enumerate(packets):
+        (HERE / f"packet-{k:03d}.bin").write_bytes(p.data)
+    (HERE / "stream.fcs").write_bytes(stream_bytes(settings.header, packets))
+    (HERE / "model.json").write_text(json.dumps({
+        "model_id": key.model_id,
+        "combined_variances": [float(v) for v in key.combined_variances],
+        "t_combined": key.t_combined,
+        "note": "a model of the synthetic talker (2 clips x 12 frames, variance 0.99); "
+                "a decoder needs only these two fields of it"}, indent=1) + "\n")
+    (HERE / "expected.json").write_text(json.dumps({
+        "header": "header.bin", "stream_file": "stream.fcs",
+        "header_fields": {"rate": str(settings.header.rate), "n_c": settings.header.n_c,
+                          "c_step_code": settings.header.c_step_code,
+                          "pose_step_codes": list(settings.header.pose_step_codes),
+                          "rho_codes": list(settings.header.rho_codes)},
+        "packets": expected}, indent=1) + "\n")
+
+    tables = decoder.tables
+    n = 4 + settings.header.n_c
+    first_p = next(k for k, p in enumerate(packets) if not p.intra)
+    invalid = [
+        ("header", "bad magic", b"FCSX" + header[4:], [], "magic"),
+        ("header", "version 2", header[:4] + b"\x02" + header[5:], [], "version"),
+        ("header", "truncated", header[:30], [], "header: truncated"),
+        ("header", "CRC mismatch (a step code changed)",
+         header[:27] + bytes([header[27] ^ 1]) + header[28:], [], "crc"),
+        ("header", "segments present", header_with(header, 26, b"\x01"), [], "n_segments"),
+        ("header", "offset above 32", header_with(header, 44, b"\x21"), [], "offset_code"),
+        ("header", "rate 0 fps", header_with(header, 21, b"\x00\x00"), [], "rate"),
+        ("header", "another model", header_with(header, 5, bytes(16)), [], "model_id"),
+        ("header", "trailing byte", header + b"\x00", [], "header"),
+        ("packet", "empty", b"", [], "packet: empty"),
+        ("packet", "predicted packet first", packets[first_p].data, [], "intra"),
+        ("packet", "seq skips a packet", packets[first_p + 1].data if not packets[first_p + 1].intra
+         else bytes([packets[first_p].data[0] + 1]) + packets[first_p].data[1:],
+         list(range(first_p)), "seq"),
+        ("packet", "payload missing", packets[0].data[:1], [], "packet"),
+        ("packet", "a byte appended", packets[0].data + b"\xff", [], "packet"),
+        ("packet", "first bytes outside the interval", b"\x80\xff\xff\xff\xff\x00", [], "packet"),
+        ("packet", "pts prefix too long", b"\x80" + bytes(12), [], "pts"),
+        ("packet", "q takes a step code past 255",
+         crafted_intra_packet(tables, 256 - int(min(tables.step_codes)), [0] * n), [], "q"),
+    ]
+    # A header whose pose.a step is the largest and whose intra class has 6 raw bits,
+    # so that a legal escape can reach 2**26 steps = 2**41.9.
+    big = header_with(header_with(header, 28, b"\xff"), 40, bytes([0xF0 | (header[40] & 15)]))
+    big_tables = Decoder(big, key).tables
+    past = crafted_intra_packet(big_tables, 0, [1 << 26] + [0] * (n - 1))
+    stream = stream_bytes(settings.header, packets)
+    files = [
+        ("stream", "a packet cut short", stream[:-1], "truncated"),
+        ("stream", "zero length", stream[:len(header)] + b"\x00", "length 0"),
+        ("stream", "length of four bytes", stream[:len(header)] + b"\xff\xff\xff\x7f", "longer than 3 bytes"),
+    ]
+    cases = []
+    for what, name, data, before, field, own_header in \
+            [case + (None,) for case in invalid] + [("packet", "a value past 2**40", past, [], "pose.a", big)]:
+        try:
+            if what == "header":
+                Decoder(StreamHeader.from_bytes(data), key)
+            else:
+                d = Decoder(own_header or header, key)
+                for k in before:
+                    d.decode(packets[k].data)
+                d.decode(data)
+        except BitstreamError as exc:
+            if field not in str(exc):
+                raise SystemExit(f"vector {name!r}: error {exc!r} does not name {field!r}")
+        else:
+            raise SystemExit(f"vector {name!r} was accepted")
+        case = {"what": what, "name": name, "hex": data.hex(), "decode_first": before,
+                "error_names": field}
+        if own_header:
+            case["header_hex"] = own_header.hex()
+        cases.append(case)
+    for what, name, data, field in files:
+        try:
+            split_stream(data)
+        except BitstreamError as exc:
+            assert field in str(exc), (name, exc)
+        else:
+            raise SystemExit(f"vector {name!r} was accepted")
+        cases.append({"what": what, "name": name, "hex": data.hex(), "decode_first": [],
+                      "error_names": field})
+    (HERE / "invalid.json").write_text(json.dumps(cases, indent=1) + "\n")
+    print(f"wrote {len(packets)} packets ({sum(len(p.data) for p in packets)} bytes), "
+          f"{len(cases)} invalid cases, header {len(header)} bytes, n_c {settings.header.n_c}",
+          file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
