@@ -89,7 +89,8 @@ def conventional(name: str, crops: list[np.ndarray], value: int) -> tuple[int, l
     enc.options = {**options, key: str(value)}
     packets = []
     for i, rgb in enumerate(crops):
-        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24").reformat(format="yuv420p")
+        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")
+        frame = frame.reformat(format="yuv420p")
         frame.pts = i
         packets += enc.encode(frame)
     packets += enc.encode(None)

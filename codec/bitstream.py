@@ -192,7 +192,8 @@ def check_header_fields(h: StreamHeader) -> None:
             and all(ch in "0123456789abcdef" for ch in h.model_id)):
         raise BitstreamError(f"model_id: {h.model_id!r} is not 32 lowercase hex digits")
     rate = h.rate
-    if not isinstance(rate, Fraction) or not (1 <= rate.numerator <= 65535 and 1 <= rate.denominator <= 65535):
+    if not isinstance(rate, Fraction) or not (1 <= rate.numerator <= 65535
+                                              and 1 <= rate.denominator <= 65535):
         raise BitstreamError(f"rate: {rate!r} must be a fraction num/den with both in 1..65535")
     if h.n_segments != 0:
         raise BitstreamError(f"n_segments: {h.n_segments}; version 1 streams carry no segment weights")
@@ -424,7 +425,8 @@ def split_stream(data: bytes, where: str = "stream") -> tuple[StreamHeader, list
             if shift >= 21:
                 raise BitstreamError(f"{where}: packet {len(packets)}: length field longer than 3 bytes")
         if not 1 <= length <= MAX_PACKET_BYTES:
-            raise BitstreamError(f"{where}: packet {len(packets)}: length {length}, must be 1..{MAX_PACKET_BYTES}")
+            raise BitstreamError(f"{where}: packet {len(packets)}: length {length}, "
+                                 f"must be 1..{MAX_PACKET_BYTES}")
         if pos + length > n:
             raise BitstreamError(f"{where}: packet {len(packets)}: {length} bytes promised, "
                                  f"{n - pos} left in the file (truncated)")

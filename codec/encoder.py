@@ -51,7 +51,7 @@ class EncoderSettings:
     """Everything an encoder needs: the normative header plus its own choices."""
 
     header: StreamHeader
-    variances: np.ndarray              # the model's combined variances (the decoder derives classes from them)
+    variances: np.ndarray              # the model's combined variances (classes derive from them)
     intra_interval: int = 13           # frames from one intra frame to the next (0.52 s at 25 fps)
     frames_per_packet: int = 5
     rounding: float = 0.35             # index = floor(|r| + offset + rounding): < 0.5 is a dead zone

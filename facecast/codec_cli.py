@@ -154,8 +154,8 @@ def cmd_encode(args) -> int:
     summary = {"stream": str(args.output), "input": name, "frames": len(pose), "packets": len(packets),
                "bytes": size, "header_bytes": encoder.header_bytes,
                "kbps": round(8 * size / seconds / 1000, 4), "kbps_target": args.kbps,
-               "max_kbps_any_second": round(8 * max(window_bytes(encoder.header_bytes, packets, rate, encoder.header_time),
-                                                        default=0) / 1000, 4),
+               "max_kbps_any_second": round(8 * max(window_bytes(
+                   encoder.header_bytes, packets, rate, encoder.header_time), default=0) / 1000, 4),
                "n_c": settings.header.n_c, "t_combined": model.t_combined,
                "dropped_frames": encoder.stats["dropped_frames"], "model_id": model.model_id}
     if args.json:
@@ -297,7 +297,8 @@ def add_commands(subparsers) -> None:
                                  "parameter file (pose, c, fps[, pts])")
     p.add_argument("-o", "--output", required=True, help="stream file to write (.fcs)")
     _stream_options(p)
-    p.add_argument("--clip", default=None, help="which clip of a corpus folder (default: the first)")
+    p.add_argument("--clip", default=None,
+                   help="which clip of a corpus folder (default: the first; taken as 25 fps, as GRID)")
     p.add_argument("--one-pass", action="store_true",
                    help="plan from the model alone and limit the rate packet by packet, as a live "
                         "encoder must (default: two-pass, planned from the input itself)")

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from facecast.codec.bitstream import Decoder, FrameParams, split_stream, stream_bytes
+from facecast.codec.bitstream import Decoder, split_stream, stream_bytes
 from facecast.codec.encoder import encode_all
 from facecast.codec.model import Model, project, render
 from facecast.codec.ratecontrol import (Sequence, distortion_weights, fit_rho_codes, plan_stream,
@@ -128,8 +128,8 @@ def eval_codec(model: Model, corpus: Corpus, kbps: float, held_out: bool = True,
         start = time.perf_counter()
         decoded = {f.pts: f for p in packet_bytes for f in decoder.decode(p)}
         dec_seconds += time.perf_counter() - start
-        worst_second = max([worst_second] + [8 * b / 1000 for b in
-                                             window_bytes(encoder.header_bytes, packets, fps, encoder.header_time)])
+        seconds = window_bytes(encoder.header_bytes, packets, fps, encoder.header_time)
+        worst_second = max([worst_second] + [8 * b / 1000 for b in seconds])
         x = np.concatenate([seq.pose, seq.c], axis=1)
         clip_sse, last = 0.0, None
         for i, frame in enumerate(seq.frames()):
@@ -196,4 +196,4 @@ def training_sample(model: Model, corpus: Corpus, n_clips: int = 10) -> list[Seq
 
 
 __all__ = ["ClipParams", "held_out_corpus", "clip_params", "rd_bounds", "eval_codec",
-           "training_sample", "FrameParams"]
+           "training_sample"]

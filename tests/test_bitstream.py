@@ -117,7 +117,8 @@ def test_header_round_trip(header):
 
 def random_walk(seed: int, n: int, t: int, gaps: bool):
     rng = np.random.default_rng(seed)
-    pose = np.array([350.0, 8.0, 160.0, 185.0]) + np.cumsum(rng.normal(0, [1.5, 1.5, 0.3, 0.3], (n, 4)), axis=0)
+    steps = rng.normal(0, [1.5, 1.5, 0.3, 0.3], (n, 4))
+    pose = np.array([350.0, 8.0, 160.0, 185.0]) + np.cumsum(steps, axis=0)
     c = np.cumsum(rng.normal(0, 60, (n, t)), axis=0) * 0.3 + rng.normal(0, 150, (n, t))
     pts = np.cumsum(1 + (rng.random(n) < 0.1) * rng.integers(1, 4, n)) if gaps else np.arange(n)
     return [FrameParams(int(p), pose[i], c[i]) for i, p in enumerate(pts)]

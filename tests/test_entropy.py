@@ -15,8 +15,10 @@ from facecast.codec.entropy import (BINS_PER_CLASS, RangeDecoder, RangeEncoder, 
 from facecast.codec.quantise import N_CLASSES, rice_bits
 from facecast.errors import BitstreamError
 
+# (class, index); the encoder keeps indices within +-2**20 (spec: "An encoder must").
 residual = st.tuples(st.integers(0, N_CLASSES - 1),
-                     st.one_of(st.integers(-3, 3), st.integers(-5000, 5000), st.integers(-(1 << 20), 1 << 20)))
+                     st.one_of(st.integers(-3, 3), st.integers(-5000, 5000),
+                               st.integers(-(1 << 20), 1 << 20)))
 
 
 def encode_values(items):

@@ -43,6 +43,8 @@ def synthetic_model_and_params():
         root = write_synthetic_corpus(Path(tmp) / "corpus", n_clips=2, n_frames=12, progress=False)
         corpus = open_corpus(root)
         built, _ = build_model(corpus, variance=0.99, progress=False)
+        # The corpus path (a fresh temporary folder) would change the id every run.
+        built.meta["corpus"] = "synthetic talker, spec/vectors/make_vectors.py"
         save_model(built, Path(tmp) / "model.fcm")           # the id is the file's hash
         model = load_model(Path(tmp) / "model.fcm")
         model_id = model.model_id
@@ -158,8 +160,8 @@ def main() -> int:
         ("stream", "length of four bytes", stream[:len(header)] + b"\xff\xff\xff\x7f", "longer than 3 bytes"),
     ]
     cases = []
-    for what, name, data, before, field, own_header in \
-            [case + (None,) for case in invalid] + [("packet", "a value past 2**40", past, [], "pose.a", big)]:
+    every = [case + (None,) for case in invalid] + [("packet", "a value past 2**40", past, [], "pose.a", big)]
+    for what, name, data, before, field, own_header in every:
         try:
             if what == "header":
                 Decoder(StreamHeader.from_bytes(data), key)
