@@ -27,6 +27,8 @@ class ParamFileError(FacecastError, ValueError):
     """A parameter file cannot be used. The message names the file."""
 
 
+from facecast.cli import _positive  # one argument checker for the whole CLI
+
 def _kbps(text: str) -> float:
     try:
         value = float(text)
@@ -34,16 +36,6 @@ def _kbps(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected kbit/s, a positive number, got {text!r}") from None
     if not 0.05 <= value <= 1000:
         raise argparse.ArgumentTypeError(f"expected kbit/s in 0.05..1000, got {text!r}")
-    return value
-
-
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}")
     return value
 
 
