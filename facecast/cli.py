@@ -146,6 +146,12 @@ def make_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=cmd_eval_reconstruct)
     from facecast.codec_cli import add_commands, add_eval_codec  # the codec's commands (issue 4)
     add_eval_codec(esub)
+    # Each area adds its own commands from its own module (tracking, network, speech,
+    # perceptual test), so that the CLI is not one long file.
+    from facecast import net_cli, perceptual_cli, speech_cli, track_cli
+    areas = (track_cli, net_cli, speech_cli, perceptual_cli)
+    for area in areas:
+        area.add_eval(esub)
 
     p = sub.add_parser("demo", help="the main job: build, rebuild a held-out clip, write an mp4")
     p.add_argument("--corpus", default=None,
@@ -174,6 +180,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_synthetic)
     add_commands(sub)
+    for area in areas:
+        area.add_commands(sub)
     return parser
 
 

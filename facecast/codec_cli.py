@@ -20,14 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from facecast.errors import FacecastError
-
-
-class ParamFileError(FacecastError, ValueError):
-    """A parameter file cannot be used. The message names the file."""
-
-
 from facecast.cli import _positive  # one argument checker for the whole CLI
+from facecast.params import ParamFileError, read_params, write_params  # noqa: F401 (re-exported)
+
 
 def _kbps(text: str) -> float:
     try:
@@ -54,54 +49,6 @@ def _seconds(text: str) -> float:
     if not 0 < value <= 60:
         raise argparse.ArgumentTypeError(f"expected seconds in (0, 60], got {text!r}")
     return value
-
-
-# ---------------------------------------------------------------- parameter files
-
-
-def write_params(path, pose: np.ndarray, c: np.ndarray, fps: Fraction, pts: np.ndarray) -> None:
-    np.savez(path, pose=np.asarray(pose, np.float64), c=np.asarray(c, np.float64),
-             fps=np.array([fps.numerator, fps.denominator], np.int64), pts=np.asarray(pts, np.int64))
-
-
-def read_params(path) -> tuple[np.ndarray, np.ndarray, Fraction, np.ndarray]:
-    """(pose, c, fps, pts) of a parameter file, every array checked."""
-    path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError) as exc:
-        raise ParamFileError(f"{path}: not a readable parameter file (.npz): {exc}") from None
-    for name in ("pose", "c", "fps"):
-        if name not in arrays:
-            raise ParamFileError(f"{path}: no array {name!r} (needs pose, c, fps; pts optional)")
-    pose, c, fps = arrays["pose"], arrays["c"], arrays["fps"]
-    if pose.ndim != 2 or pose.shape[1] != 4 or pose.dtype.kind != "f":
-        raise ParamFileError(f"{path}: pose must be (n, 4) float, is {pose.shape} {pose.dtype}")
-    if c.ndim != 2 or len(c) != len(pose) or c.dtype.kind != "f":
-        raise ParamFileError(f"{path}: c must be (n, t) float with n = {len(pose)}, is {c.shape} {c.dtype}")
-    if len(pose) == 0:
-        raise ParamFileError(f"{path}: no frames")
-    if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(c))):
-        raise ParamFileError(f"{path}: pose or c holds NaN or infinity")
-    try:
-        if fps.size == 2 and fps.dtype.kind in "iu":
-            rate = Fraction(int(fps.ravel()[0]), int(fps.ravel()[1]))
-        elif fps.size == 1:
-            rate = Fraction(float(fps.ravel()[0])).limit_denominator(1001)
-        else:
-            raise ValueError("expected a number or [num, den]")
-        if not 0 < rate <= 1000:
-            raise ValueError(f"{float(rate)} is outside (0, 1000]")
-    except (ValueError, ZeroDivisionError, OverflowError) as exc:
-        raise ParamFileError(f"{path}: fps: {exc}") from None
-    pts = arrays.get("pts")
-    if pts is None:
-        pts = np.arange(len(pose))
-    elif pts.shape != (len(pose),) or pts.dtype.kind not in "iu" or (len(pts) and pts.min() < 0) \
-            or np.any(np.diff(pts) <= 0):
-        raise ParamFileError(f"{path}: pts must be ({len(pose)},) whole numbers >= 0, strictly increasing")
-    return pose.astype(np.float64), c.astype(np.float64), rate, pts.astype(np.int64)
 
 
 def _input_params(model, path: Path, clip_name: str | None):

@@ -1,0 +1,110 @@
+"""Per-frame parameter files: the encoder's input and the tracker's output.
+
+A parameter file is an ``.npz`` (NumPy's zip of ``.npy`` arrays, readable without
+facecast and without pickle) holding, for n frames:
+
+``pose``     (n, 4) float  similarity pose [a, b, tx, ty]: image = [[a, -b], [b, a]] @ shape + t
+``c``        (n, t) float  combined model parameters
+``fps``      (2,) int      frame rate as [numerator, denominator]
+``pts``      (n,) int      frame numbers at that rate, strictly increasing (optional; default 0..n-1)
+``quality``  (n,) float    fit quality in [0, 1], higher is better (optional; the tracker writes it)
+``landmarks``(n, 68, 2) float  image-space landmarks of the fit (optional; the tracker writes it)
+
+Readers ignore arrays they do not know, so writers may add more.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+from facecast.errors import FacecastError
+
+
+class ParamFileError(FacecastError, ValueError):
+    """A parameter file cannot be used. The message names the file."""
+
+
+@dataclass(frozen=True)
+class Params:
+    pose: np.ndarray
+    c: np.ndarray
+    fps: Fraction
+    pts: np.ndarray
+    quality: np.ndarray | None = None
+    landmarks: np.ndarray | None = None
+
+
+def write_params(path, pose: np.ndarray, c: np.ndarray, fps: Fraction, pts: np.ndarray,
+                 quality: np.ndarray | None = None, landmarks: np.ndarray | None = None) -> None:
+    fps = Fraction(fps)
+    arrays = dict(pose=np.asarray(pose, np.float64), c=np.asarray(c, np.float64),
+                  fps=np.array([fps.numerator, fps.denominator], np.int64),
+                  pts=np.asarray(pts, np.int64))
+    if quality is not None:
+        arrays["quality"] = np.asarray(quality, np.float64)
+    if landmarks is not None:
+        arrays["landmarks"] = np.asarray(landmarks, np.float64)
+    # np.savez appends ".npz" to names without it; write to an open file so the name is kept.
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def load_params(path) -> Params:
+    """Every array of a parameter file, checked; the error names the file and the array."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError) as exc:
+        raise ParamFileError(f"{path}: not a readable parameter file (.npz): {exc}") from None
+    for name in ("pose", "c", "fps"):
+        if name not in arrays:
+            raise ParamFileError(f"{path}: no array {name!r} (needs pose, c, fps; pts optional)")
+    pose, c, fps = arrays["pose"], arrays["c"], arrays["fps"]
+    if pose.ndim != 2 or pose.shape[1] != 4 or pose.dtype.kind != "f":
+        raise ParamFileError(f"{path}: pose must be (n, 4) float, is {pose.shape} {pose.dtype}")
+    if c.ndim != 2 or len(c) != len(pose) or c.dtype.kind != "f":
+        raise ParamFileError(f"{path}: c must be (n, t) float with n = {len(pose)}, is {c.shape} {c.dtype}")
+    if len(pose) == 0:
+        raise ParamFileError(f"{path}: no frames")
+    if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(c))):
+        raise ParamFileError(f"{path}: pose or c holds NaN or infinity")
+    try:
+        if fps.size == 2 and fps.dtype.kind in "iu":
+            rate = Fraction(int(fps.ravel()[0]), int(fps.ravel()[1]))
+        elif fps.size == 1:
+            rate = Fraction(float(fps.ravel()[0])).limit_denominator(1001)
+        else:
+            raise ValueError("expected a number or [num, den]")
+        if not 0 < rate <= 1000:
+            raise ValueError(f"{float(rate)} is outside (0, 1000]")
+    except (ValueError, ZeroDivisionError, OverflowError) as exc:
+        raise ParamFileError(f"{path}: fps: {exc}") from None
+    n = len(pose)
+    pts = arrays.get("pts")
+    if pts is None:
+        pts = np.arange(n)
+    elif pts.shape != (n,) or pts.dtype.kind not in "iu" or (len(pts) and pts.min() < 0) \
+            or np.any(np.diff(pts) <= 0):
+        raise ParamFileError(f"{path}: pts must be ({n},) whole numbers >= 0, strictly increasing")
+    quality = arrays.get("quality")
+    if quality is not None and (quality.shape != (n,) or quality.dtype.kind != "f"):
+        raise ParamFileError(f"{path}: quality must be ({n},) float, is {quality.shape} {quality.dtype}")
+    landmarks = arrays.get("landmarks")
+    if landmarks is not None and (landmarks.ndim != 3 or landmarks.shape[0] != n
+                                  or landmarks.shape[2] != 2 or landmarks.dtype.kind != "f"):
+        raise ParamFileError(f"{path}: landmarks must be ({n}, points, 2) float, is "
+                             f"{landmarks.shape} {landmarks.dtype}")
+    return Params(pose.astype(np.float64), c.astype(np.float64), rate, pts.astype(np.int64),
+                  None if quality is None else quality.astype(np.float64),
+                  None if landmarks is None else landmarks.astype(np.float64))
+
+
+def read_params(path) -> tuple[np.ndarray, np.ndarray, Fraction, np.ndarray]:
+    """(pose, c, fps, pts) of a parameter file, every array checked."""
+    p = load_params(path)
+    return p.pose, p.c, p.fps, p.pts
