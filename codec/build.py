@@ -8,7 +8,7 @@ so memory is the appearance matrix and one decoded clip, never the raw video.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -19,7 +19,7 @@ from facecast.codec.pca import PCA, modes_for, pca
 from facecast.codec.procrustes import (align_similarity_batch, generalised_procrustes, invert_pose,
                                       normalise_shape)
 from facecast.codec.warp import ReferenceFrame, make_reference_frame, sample_frame, triangulate
-from facecast.corpus import Corpus, FrameReport, iter_labelled_frames, read_landmarks
+from facecast.corpus import Corpus, FrameReport, select_frames, iter_labelled_frames, read_landmarks
 from facecast.errors import ModelError
 from facecast.plugins.reference import check_params, reference_shapes
 from facecast.progress import track
@@ -38,21 +38,38 @@ class TrainingShapes:
     report: FrameReport
 
 
-def collect_shapes(corpus: Corpus, progress: bool = True) -> TrainingShapes:
-    """Pass 1: the finite landmark rows of every clip; NaN rows are skipped and counted."""
+def collect_shapes(corpus: Corpus, progress: bool = True,
+                   only: Sequence[tuple[str, int]] | None = None) -> TrainingShapes:
+    """Pass 1: the finite landmark rows of every clip; NaN rows are skipped and counted.
+
+    With ``only``, just those (clip, frame) pairs are used (the paper's bootstrap from
+    a few labelled frames); a pair past the end of its clip's landmarks is an error."""
     report = FrameReport()
     shapes, frames = [], []
     n_points = None
-    for clip in track(corpus.clips, "reading landmarks", enabled=progress):
+    wanted = None if only is None else select_frames(corpus, only)
+    clips = [c for c in corpus.clips if wanted is None or c.name in wanted]
+    for clip in track(clips, "reading landmarks", enabled=progress):
         lm = read_landmarks(clip)
         if n_points is None:
             n_points = lm.shape[1]
         elif lm.shape[1] != n_points:
             raise ModelError(f"{clip.landmarks}: {lm.shape[1]} points, earlier clips have {n_points}")
         ok = np.all(np.isfinite(lm), axis=(1, 2))
-        for i in np.flatnonzero(~ok):
+        if wanted is not None:
+            listed = np.zeros(len(lm), bool)
+            beyond = [i for i in wanted[clip.name] if i >= len(lm)]
+            if beyond:
+                raise ModelError(f"{clip.landmarks}: labelled frame {beyond[0]} is past the last "
+                                 f"of its {len(lm)} landmark rows")
+            listed[sorted(wanted[clip.name])] = True
+        else:
+            listed = np.ones(len(lm), bool)
+        bad = listed & ~ok
+        ok &= listed
+        for i in np.flatnonzero(bad):
             report.skipped.append((clip.name, int(i)))
-        report.frames_skipped += int((~ok).sum())
+        report.frames_skipped += int(bad.sum())
         report.frames_used += int(ok.sum())
         shapes.append(lm[ok].astype(np.float64))
         frames.extend((clip.name, int(i)) for i in np.flatnonzero(ok))
@@ -128,7 +145,8 @@ def shape_weight_of(shape: PCA, appearance: PCA) -> float:
 def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None,
                 reference: str = "mean", reference_params: Mapping[str, float] | None = None,
                 sub_variance: float | None = None, pca_method: str = "auto",
-                progress: bool = True) -> tuple[Model, FrameReport]:
+                progress: bool = True, frames: Sequence[tuple[str, int]] | None = None,
+                ) -> tuple[Model, FrameReport]:
     """Build the combined model of ``corpus``.
 
     Parameters
@@ -141,10 +159,12 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
         all three PCAs). A higher value lets the combined truncation alone set
         the quality, at the cost of a slower build and more parameters.
     pca_method : "auto", "gram" or "randomized" for the appearance PCA.
+    frames : build from only these (clip, frame) pairs (``facecast build --labels``).
     """
     if sub_variance is None:
         sub_variance = variance
-    training = collect_shapes(corpus, progress)
+    training = collect_shapes(corpus, progress, only=frames)
+    used = [c for c in corpus.clips if c.name in {name for name, _ in training.frames}]
     mean, aligned, _ = generalised_procrustes(training.shapes)
     n, p, _ = aligned.shape
     shape_pca = pca(aligned.reshape(n, 2 * p), sub_variance, method="exact")
@@ -167,7 +187,8 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
         "format": "facecast-model",
         "n_train": n,
         "frames_skipped": training.report.frames_skipped,
-        "clips": [c.name for c in corpus.clips],
+        "clips": [c.name for c in used],
+        "labelled_frames": None if frames is None else len(training.frames),
         "corpus": str(corpus.root),
         "variance": float(variance),
         "count": count,
@@ -187,7 +208,7 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
     # Every training frame's pose, by the same convention as model.shape_params.
     poses = np.stack([invert_pose(q_) for q_ in
                       align_similarity_batch(training.shapes, normalise_shape(mean_shape))])
-    clip_index = {c.name: i for i, c in enumerate(corpus.clips)}
+    clip_index = {c.name: i for i, c in enumerate(used)}
     frame_refs = np.array([(clip_index[c], i) for c, i in training.frames], dtype=np.int32)
     model = Model(
         mean_shape=mean_shape,

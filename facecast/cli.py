@@ -47,10 +47,14 @@ def cmd_build(args) -> int:
 
     params = {"enlarge": args.enlarge} if args.enlarge is not None else None
     corpus = open_corpus(args.corpus, clips=args.clips)
+    frames = None
+    if args.labels is not None:
+        from facecast.corpus import read_labelled_list
+        frames = read_labelled_list(args.labels)
     model, report = build_model(corpus, variance=args.variance, count=args.count,
                                 reference=args.reference, reference_params=params,
                                 sub_variance=args.sub_variance, pca_method=args.pca,
-                                progress=not args.quiet)
+                                progress=not args.quiet, frames=frames)
     model_id = save_model(model, args.output)
     print(f"{args.output}: model {model_id}, {report.summary()}, t_shape {model.t_shape}, "
           f"t_appearance {model.t_appearance}, t_combined {model.t_combined}, "
@@ -124,6 +128,9 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--enlarge", type=float, default=None,
                    help="canonical reference: eye and mouth magnification (default 1.5)")
     p.add_argument("--clips", type=_positive, default=None, help="use only the first N clips")
+    p.add_argument("--labels", default=None,
+                   help="build from only the (clip, frame) pairs listed in this file "
+                        "(the format of labelled-50.txt)")
     p.add_argument("--pca", default="auto", choices=["auto", "gram", "randomized"],
                    help="appearance PCA method (default auto)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")

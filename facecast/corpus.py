@@ -563,7 +563,7 @@ def iter_video(clip: Clip | str | Path) -> Iterator[np.ndarray]:
 # --------------------------------------------------------------------------- labelled frames
 
 
-def _selection(corpus: Corpus, frames: Iterable[tuple[str, int]]) -> dict[str, set[int]]:
+def select_frames(corpus: Corpus, frames: Iterable[tuple[str, int]]) -> dict[str, set[int]]:
     names = {c.name for c in corpus.clips}
     wanted: dict[str, set[int]] = {}
     for item in frames:
@@ -594,7 +594,7 @@ def iter_labelled_frames(
     """
     if report is None:
         report = FrameReport()
-    wanted = None if frames is None else _selection(corpus, frames)
+    wanted = None if frames is None else select_frames(corpus, frames)
     clips = [c for c in corpus.clips if wanted is None or c.name in wanted]
     n_points: int | None = None
     first_lm: Path | None = None
