@@ -16,7 +16,7 @@ For each facecast point it reports the bitrate each other codec needs for the
 same PSNR (log-rate interpolation along its curve) and the ratio, where the
 curves overlap. Writes a JSON table and a PNG plot (matplotlib, Agg).
 
-    python benchmarks/bench_codec_rd.py [--model out/m100.fcm] [--clips 10] \\
+    python benchmarks/bench_codec_rd.py [--model out/bench/build-100-mean.fcm] [--clips 10] \\
         [--kbps 0.5 1 2 4 8] [-o out/bench/codec_rd]
 """
 
@@ -120,7 +120,7 @@ def interpolate_rate(curve: list[tuple[float, float]], psnr: float) -> float | N
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--corpus", default=str(CORPUS))
-    ap.add_argument("--model", default=str(ROOT / "out" / "m100.fcm"))
+    ap.add_argument("--model", default=str(ROOT / "out" / "bench" / "build-100-mean.fcm"))
     ap.add_argument("--clips", type=int, default=10, help="held-out clips (default 10)")
     ap.add_argument("--kbps", type=float, nargs="+", default=[0.5, 1.0, 2.0, 4.0, 8.0])
     ap.add_argument("--codecs", nargs="+", default=list(CODECS))

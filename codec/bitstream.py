@@ -2,13 +2,13 @@
 
 This module is the reference implementation of spec/bitstream.md and is written
 to be read beside it. A stream is one ``StreamHeader`` and a sequence of
-packets; a packet holds 1 to 16 consecutive frames of parameters (pose and the
-first ``n_c`` combined weights c), the first of them intra-coded if the packet is
-an intra packet. The decoder, like PyAV's, turns one packet into a list of frames::
+packets; a packet holds 1 to 16 consecutive frames of parameters (pose, the
+first ``n_c`` combined weights c, and the weights of each open segment of a
+multi-segment model), the first of them intra-coded if the packet is an intra packet. The decoder, like PyAV's, turns one packet into a list of frames::
 
     decoder = Decoder(header, model)          # refuses a header for another model
     for packet in packets:
-        for frame in decoder.decode(packet):  # FrameParams(pts, pose, c)
+        for frame in decoder.decode(packet):  # FrameParams(pts, pose, c, segments)
             ...
 
 Every malformed input raises ``BitstreamError`` whose message names the field; the
@@ -42,12 +42,15 @@ VALUE_LIMIT = 2.0 ** 40          # |any decoded parameter| must stay below this
 PTS_MAX_PREFIX = 40              # Exp-Golomb prefixes of pts and gaps: values below 2**41
 PTS_K = 4                        # intra pts: order-4 Exp-Golomb (9 bits to pts 79, 29 at one hour)
 Q_MAX_PREFIX = 9
+MAX_SEGMENTS = 8                 # segment-weight groups a stream may carry
 
 _FIXED = struct.Struct("<4sB16sHHBBB4B4h4BB")   # the header before the rho table: 45 bytes
 # Pose classes share a byte per component: the intra class (8..23) less 8 in the
 # high nibble, the predicted class (0..15) in the low one.
 POSE_INTRA_CLASS_MIN, POSE_CLASS_SPAN = 8, 16
 HEADER_MIN_BYTES = _FIXED.size + 4
+# The longest header there can be: 255 c components, and 8 segments of 255.
+HEADER_MAX_BYTES = HEADER_MIN_BYTES + 64 + MAX_SEGMENTS * (2 + 64)
 
 # Context layout (spec, "Contexts"): residual contexts of intra frames, then of
 # predicted frames (BINS_PER_CLASS per class), then three packet-level groups.
@@ -56,7 +59,8 @@ CTX_PRED = N_CLASSES * BINS_PER_CLASS
 CTX_GAP = 2 * N_CLASSES * BINS_PER_CLASS
 CTX_Q_CHANGE = CTX_GAP + 1
 CTX_FRAMES = CTX_Q_CHANGE + 1             # a 4-bit tree: 15 contexts
-N_CONTEXTS = CTX_FRAMES + 15
+CTX_SEGMENT_OPEN = CTX_FRAMES + 15        # one per segment: is it open in this frame?
+N_CONTEXTS = CTX_SEGMENT_OPEN + MAX_SEGMENTS
 _INITIAL_CONTEXTS = (entropy.class_contexts() + entropy.class_contexts()
                      + [entropy.PROB_HALF] * (N_CONTEXTS - CTX_GAP))
 
@@ -68,11 +72,18 @@ def initial_contexts() -> list[int]:
 
 @dataclass(frozen=True, eq=False)
 class FrameParams:
-    """One frame's parameters: pts in frame periods, pose (a, b, tx, ty), c (n_c,)."""
+    """One frame's parameters: pts in frame periods, pose (a, b, tx, ty), c (n_c,).
+
+    ``segments`` holds, for each segment of a multi-segment model in model order,
+    that segment's weights (a 1-D array) if the segment is open in this frame, or
+    None if it is closed (the whole-face model then renders it). Empty for a stream
+    without segments; an encoder treats missing trailing entries as closed.
+    """
 
     pts: int
     pose: np.ndarray
     c: np.ndarray
+    segments: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -99,6 +110,32 @@ class Packet:
 
 
 @dataclass(frozen=True)
+class SegmentCoding:
+    """How one segment's weights are coded: its step code and a predictor per component."""
+
+    step_code: int
+    rho_codes: tuple[int, ...]       # one per coded weight of the segment: n of them
+
+    @property
+    def n(self) -> int:
+        return len(self.rho_codes)
+
+
+def _rho_bytes(codes) -> bytes:
+    out = bytearray(-(-len(codes) // 4))
+    for i, code in enumerate(codes):
+        out[i // 4] |= code << (2 * (i % 4))
+    return bytes(out)
+
+
+def _rho_codes(data: bytes, n: int, field: str) -> tuple[int, ...]:
+    codes = tuple((data[i // 4] >> (2 * (i % 4))) & 3 for i in range(n))
+    if n % 4 and data[-1] >> (2 * (n % 4)):
+        raise BitstreamError(f"{field}: unused bits of the last rho byte are not zero")
+    return codes
+
+
+@dataclass(frozen=True)
 class StreamHeader:
     """The stream header: what a decoder must know before the first packet (spec table)."""
 
@@ -111,27 +148,30 @@ class StreamHeader:
     pose_pred_class: tuple[int, int, int, int]
     offset_code: int
     rho_codes: tuple[int, ...]                      # one per coded c component: n_c of them
-    n_segments: int = 0
+    segments: tuple[SegmentCoding, ...] = ()        # one per segment of the model, in order
 
     @property
     def n_c(self) -> int:
         return len(self.rho_codes)
 
     @property
+    def n_segments(self) -> int:
+        return len(self.segments)
+
+    @property
     def size(self) -> int:
-        return HEADER_MIN_BYTES + -(-self.n_c // 4)
+        return HEADER_MIN_BYTES + -(-self.n_c // 4) + sum(2 + -(-s.n // 4) for s in self.segments)
 
     def to_bytes(self) -> bytes:
         check_header_fields(self)
-        rho = bytearray(-(-self.n_c // 4))
-        for i, code in enumerate(self.rho_codes):
-            rho[i // 4] |= code << (2 * (i % 4))
         body = _FIXED.pack(MAGIC, VERSION, bytes.fromhex(self.model_id), self.rate.numerator,
                            self.rate.denominator, self.n_c, self.n_segments, self.c_step_code,
                            *self.pose_step_codes, *self.pose_origin,
                            *((i - POSE_INTRA_CLASS_MIN) << 4 | p
                              for i, p in zip(self.pose_intra_class, self.pose_pred_class)),
-                           self.offset_code) + bytes(rho)
+                           self.offset_code) + _rho_bytes(self.rho_codes)
+        for s in self.segments:
+            body += bytes((s.n, s.step_code)) + _rho_bytes(s.rho_codes)
         return body + struct.pack("<I", zlib.crc32(body))
 
     @classmethod
@@ -144,19 +184,29 @@ class StreamHeader:
 
 
 def header_size(prefix: bytes) -> int:
-    """The whole header's size from its first ``_FIXED.size`` bytes (magic, version and n_c checked)."""
+    """The whole header's size from as much of its start as is given (magic, version,
+    n_segments and each segment's size checked); BitstreamError if the prefix is too
+    short to tell."""
     if len(prefix) < _FIXED.size:
         raise BitstreamError(f"header: truncated ({len(prefix)} bytes, at least {HEADER_MIN_BYTES})")
     if prefix[:4] != MAGIC:
         raise BitstreamError(f"magic: {bytes(prefix[:4])!r} is not {MAGIC!r}: not a facecast stream")
     if prefix[4] != VERSION:
         raise BitstreamError(f"version: {prefix[4]}, this decoder reads version {VERSION}")
-    return HEADER_MIN_BYTES + -(-prefix[25] // 4)
+    n_segments = prefix[26]
+    if n_segments > MAX_SEGMENTS:
+        raise BitstreamError(f"n_segments: {n_segments}, at most {MAX_SEGMENTS}")
+    pos = _FIXED.size + -(-prefix[25] // 4)
+    for s in range(n_segments):
+        if len(prefix) <= pos:
+            raise BitstreamError(f"header: truncated in segment {s} ({len(prefix)} bytes)")
+        pos += 2 + -(-prefix[pos] // 4)
+    return pos + 4
 
 
 def parse_header(data: bytes) -> tuple[StreamHeader, int]:
     """(header, bytes used) from the start of ``data``."""
-    data = bytes(data[:HEADER_MIN_BYTES + 64])         # the longest header there can be
+    data = bytes(data[:HEADER_MAX_BYTES])              # the longest header there can be
     size = header_size(data)
     if len(data) < size:
         raise BitstreamError(f"header: truncated ({len(data)} bytes, this one needs {size})")
@@ -165,17 +215,21 @@ def parse_header(data: bytes) -> tuple[StreamHeader, int]:
         raise BitstreamError("crc: the header's CRC-32 does not match its bytes (corrupt)")
     f = _FIXED.unpack(body[:_FIXED.size])
     num, den, n_c = f[3], f[4], f[5]
-    rho_bytes = body[_FIXED.size:]
-    rho = tuple((rho_bytes[i // 4] >> (2 * (i % 4))) & 3 for i in range(n_c))
-    if n_c % 4 and rho_bytes[-1] >> (2 * (n_c % 4)):
-        raise BitstreamError("rho: unused bits of the last rho byte are not zero")
+    pos = _FIXED.size + -(-n_c // 4)
+    rho = _rho_codes(body[_FIXED.size:pos], n_c, "rho")
+    segments = []
+    for s in range(f[6]):
+        n, step = body[pos], body[pos + 1]
+        end = pos + 2 + -(-n // 4)
+        segments.append(SegmentCoding(step, _rho_codes(body[pos + 2:end], n, f"segment[{s}].rho")))
+        pos = end
     if num == 0 or den == 0:
         raise BitstreamError(f"rate: {num}/{den} frames per second; both must be at least 1")
     header = StreamHeader(model_id=f[2].hex(), rate=Fraction(num, den), c_step_code=f[7],
                           pose_step_codes=tuple(f[8:12]), pose_origin=tuple(f[12:16]),
                           pose_intra_class=tuple(POSE_INTRA_CLASS_MIN + (b >> 4) for b in f[16:20]),
                           pose_pred_class=tuple(b & 15 for b in f[16:20]),
-                          offset_code=f[20], rho_codes=rho, n_segments=f[6])
+                          offset_code=f[20], rho_codes=rho, segments=tuple(segments))
     check_header_fields(header)
     return header, size
 
@@ -195,8 +249,8 @@ def check_header_fields(h: StreamHeader) -> None:
     if not isinstance(rate, Fraction) or not (1 <= rate.numerator <= 65535
                                               and 1 <= rate.denominator <= 65535):
         raise BitstreamError(f"rate: {rate!r} must be a fraction num/den with both in 1..65535")
-    if h.n_segments != 0:
-        raise BitstreamError(f"n_segments: {h.n_segments}; version 1 streams carry no segment weights")
+    if not 0 <= h.n_segments <= MAX_SEGMENTS:
+        raise BitstreamError(f"n_segments: {h.n_segments}, at most {MAX_SEGMENTS}")
     if not 0 <= h.n_c <= 255:
         raise BitstreamError(f"n_c: {h.n_c} components; at most 255")
     _check_ints("c_step_code", [h.c_step_code], 0, STEP_CODES - 1)
@@ -210,6 +264,13 @@ def check_header_fields(h: StreamHeader) -> None:
     _check_ints("pose_pred_class", h.pose_pred_class, 0, POSE_CLASS_SPAN - 1)
     _check_ints("offset_code", [h.offset_code], 0, MAX_OFFSET_CODE)
     _check_ints("rho_codes", h.rho_codes, 0, len(RHO) - 1)
+    for s, seg in enumerate(h.segments):
+        if not isinstance(seg, SegmentCoding):
+            raise BitstreamError(f"segments[{s}]: must be a SegmentCoding")
+        if not 1 <= seg.n <= 255:
+            raise BitstreamError(f"segment[{s}].n: {seg.n} weights; 1..255")
+        _check_ints(f"segment[{s}].step_code", [seg.step_code], 0, STEP_CODES - 1)
+        _check_ints(f"segment[{s}].rho", seg.rho_codes, 0, len(RHO) - 1)
 
 
 # ---------------------------------------------------------------- per-stream tables
@@ -219,40 +280,84 @@ def check_header_fields(h: StreamHeader) -> None:
 class StreamTables:
     """What the header and the model's variances fix for the whole stream, per component.
 
-    Components are ordered pose (4) then c (n_c), as in every packet.
+    Components are ordered pose (4), c (n_c), then each segment's weights, as in
+    every packet; ``segment_slices`` says where each segment's run lies.
     """
 
     header: StreamHeader
-    step_codes: np.ndarray       # (4 + n_c,) int: base step codes
-    rho: np.ndarray              # (4 + n_c,) float64 predictor coefficients
-    intra_origin: np.ndarray     # (4 + n_c,) float64: the prediction of an intra frame
+    step_codes: np.ndarray       # (n,) int: base step codes
+    rho: np.ndarray              # (n,) float64 predictor coefficients
+    intra_origin: np.ndarray     # (n,) float64: the prediction of an intra frame
     intra_base: tuple[int, ...]  # context index of each component's class, intra frames
     pred_base: tuple[int, ...]   # ... predicted frames
     intra_rice: tuple[int, ...]
     pred_rice: tuple[int, ...]
     offset: float
+    segment_slices: tuple[tuple[int, int], ...] = ()
+
+    @property
+    def n_core(self) -> int:
+        """Pose and c: the components every frame carries."""
+        return N_POSE + self.header.n_c
 
     @classmethod
-    def of(cls, header: StreamHeader, variances: np.ndarray) -> "StreamTables":
+    def of(cls, header: StreamHeader, variances: np.ndarray,
+           segment_variances=()) -> "StreamTables":
         n_c = header.n_c
         variances = np.asarray(variances, dtype=np.float64)
         if n_c > len(variances):
             raise BitstreamError(f"n_c: the stream codes {n_c} components, the model has {len(variances)}")
+        if header.n_segments > len(segment_variances):
+            raise BitstreamError(f"n_segments: the stream codes {header.n_segments} segments, "
+                                 f"the model has {len(segment_variances)}")
         c_step = float(STEP_TABLE[header.c_step_code])
         c_intra = [class_of_variance(float(v), c_step) for v in variances[:n_c]]
         intra = list(header.pose_intra_class) + c_intra
         pred = list(header.pose_pred_class) + [predicted_class(z, r) for z, r in
                                                zip(c_intra, header.rho_codes)]
-        codes = np.array(list(header.pose_step_codes) + [header.c_step_code] * n_c, dtype=np.int64)
-        origin = np.zeros(N_POSE + n_c)
+        codes = list(header.pose_step_codes) + [header.c_step_code] * n_c
+        rho = [1.0] * N_POSE + [RHO[r] for r in header.rho_codes]
+        slices, start = [], N_POSE + n_c
+        for s, seg in enumerate(header.segments):
+            seg_var = np.asarray(segment_variances[s], dtype=np.float64).ravel()
+            if seg.n > len(seg_var):
+                raise BitstreamError(f"segment[{s}].n: the stream codes {seg.n} weights, "
+                                     f"the model's segment has {len(seg_var)}")
+            step = float(STEP_TABLE[seg.step_code])
+            seg_intra = [class_of_variance(float(v), step) for v in seg_var[:seg.n]]
+            intra += seg_intra
+            pred += [predicted_class(z, r) for z, r in zip(seg_intra, seg.rho_codes)]
+            codes += [seg.step_code] * seg.n
+            rho += [RHO[r] for r in seg.rho_codes]
+            slices.append((start, start + seg.n))
+            start += seg.n
+        codes = np.array(codes, dtype=np.int64)
+        origin = np.zeros(len(codes))
         origin[:N_POSE] = np.array(header.pose_origin, dtype=np.float64) * STEP_TABLE[codes[:N_POSE]]
-        rho = np.array([1.0] * N_POSE + [RHO[r] for r in header.rho_codes])
-        return cls(header=header, step_codes=codes, rho=rho, intra_origin=origin,
+        return cls(header=header, step_codes=codes, rho=np.array(rho), intra_origin=origin,
                    intra_base=tuple(CTX_INTRA + BINS_PER_CLASS * z for z in intra),
                    pred_base=tuple(CTX_PRED + BINS_PER_CLASS * z for z in pred),
                    intra_rice=tuple(rice_bits(z) for z in intra),
                    pred_rice=tuple(rice_bits(z) for z in pred),
-                   offset=header.offset_code / OFFSET_UNIT)
+                   offset=header.offset_code / OFFSET_UNIT, segment_slices=tuple(slices))
+
+    def predicted_mask(self, first_intra: bool, was_open, now_open) -> np.ndarray:
+        """Which components of a frame are predicted from the previous frame.
+
+        Pose and c are, except in an intra packet's first frame; a segment's
+        weights are only if the segment is open now and was open in the frame
+        before (else its first open frame starts from zero, coded as intra)."""
+        mask = np.full(len(self.step_codes), not first_intra)
+        for (lo, hi), was, now in zip(self.segment_slices, was_open, now_open):
+            mask[lo:hi] = (not first_intra) and was and now
+        return mask
+
+    def coded_mask(self, now_open) -> np.ndarray:
+        """Which components a frame carries: pose, c, and the weights of open segments."""
+        mask = np.ones(len(self.step_codes), bool)
+        for (lo, hi), now in zip(self.segment_slices, now_open):
+            mask[lo:hi] = now
+        return mask
 
     def steps(self, q: int) -> np.ndarray:
         """Every component's step in a packet with quantiser offset ``q``."""
@@ -262,8 +367,14 @@ class StreamTables:
         return STEP_TABLE[codes]
 
 
-def component_names(n_c: int) -> list[str]:
-    return ["pose.a", "pose.b", "pose.tx", "pose.ty"] + [f"c[{i}]" for i in range(n_c)]
+def component_names(n_c: int, segment_sizes=()) -> list[str]:
+    return (["pose.a", "pose.b", "pose.tx", "pose.ty"] + [f"c[{i}]" for i in range(n_c)]
+            + [f"segment[{s}][{i}]" for s, n in enumerate(segment_sizes) for i in range(n)])
+
+
+def segment_variances_of(model) -> tuple:
+    """The per-segment weight variances of a model (empty for a whole-face model)."""
+    return tuple(getattr(model, "segment_variances", None) or ())
 
 
 # ---------------------------------------------------------------- the reference decoder
@@ -274,16 +385,18 @@ class _State:
     """What a predicted packet decodes from: the state its predecessor left."""
 
     contexts: list[int]
-    previous: np.ndarray       # the last frame's reconstruction, pose then c
+    previous: np.ndarray       # the last frame's reconstruction, pose, c, segments (0 if closed)
     last_pts: int
     q: int
     next_seq: int
+    was_open: tuple[bool, ...] = ()   # each segment's flag in the last frame
 
 
 class Decoder:
     """Packets in, frames out, for one stream of one model.
 
-    ``model`` is anything with ``model_id`` and ``combined_variances`` (a Model).
+    ``model`` is anything with ``model_id`` and ``combined_variances`` (a Model), and
+    ``segment_variances`` (one array per segment) if the stream carries segments.
     After a rejected or lost packet the decoder discards predicted packets until
     the next intra packet, each with a BitstreamError saying so.
     """
@@ -295,8 +408,8 @@ class Decoder:
             raise BitstreamError(f"model_id: the stream is for model {header.model_id}, "
                                  f"this decoder holds model {model.model_id}")
         self.header = header
-        self.tables = StreamTables.of(header, model.combined_variances)
-        self.names = component_names(header.n_c)
+        self.tables = StreamTables.of(header, model.combined_variances, segment_variances_of(model))
+        self.names = component_names(header.n_c, [s.n for s in header.segments])
         self._state: _State | None = None
 
     @property
@@ -334,6 +447,7 @@ class Decoder:
             pts = entropy.decode_exp_golomb_k(dec, PTS_K, PTS_MAX_PREFIX, "pts")
             q = entropy.decode_signed(dec, Q_MAX_PREFIX, "q")
             previous = t.intra_origin
+            was_open = (False,) * len(t.segment_slices)
         else:
             probs = state.contexts                    # the state is consumed, not shared
             gap = 0
@@ -344,24 +458,43 @@ class Decoder:
             if dec.bit(probs, CTX_Q_CHANGE):
                 q += entropy.decode_signed(dec, Q_MAX_PREFIX, "q")
             previous = state.previous
+            was_open = state.was_open
         n_frames = entropy.decode_tree(dec, probs, CTX_FRAMES, 4) + 1
         steps = t.steps(q)
+        names = self.names
         frames = []
         for f in range(n_frames):
             first_intra = intra and f == 0
+            v = np.zeros(len(names), dtype=np.int64)
+            core = t.n_core
             base = t.intra_base if first_intra else t.pred_base
             rice = t.intra_rice if first_intra else t.pred_rice
-            v = np.array([entropy.decode_residual(dec, probs, base[j], rice[j], name)
-                          for j, name in enumerate(self.names)], dtype=np.int64)
-            predicted = t.intra_origin if first_intra else t.rho * previous
-            previous = reconstruct(predicted, v, steps, t.offset)
+            for j in range(core):
+                v[j] = entropy.decode_residual(dec, probs, base[j], rice[j], names[j])
+            now_open = []
+            for s, (lo, hi) in enumerate(t.segment_slices):
+                is_open = bool(dec.bit(probs, CTX_SEGMENT_OPEN + s))
+                now_open.append(is_open)
+                if is_open:
+                    predicted_run = not first_intra and was_open[s]
+                    base = t.pred_base if predicted_run else t.intra_base
+                    rice = t.pred_rice if predicted_run else t.intra_rice
+                    for j in range(lo, hi):
+                        v[j] = entropy.decode_residual(dec, probs, base[j], rice[j], names[j])
+            mask = t.predicted_mask(first_intra, was_open, now_open)
+            predicted = np.where(mask, t.rho * previous, t.intra_origin)
+            previous = reconstruct(predicted, v, steps, t.offset) * t.coded_mask(now_open)
             if not np.all(np.abs(previous) < VALUE_LIMIT):
                 j = int(np.argmax(~(np.abs(previous) < VALUE_LIMIT)))
-                raise BitstreamError(f"{self.names[j]}: frame {pts + f} decodes to "
+                raise BitstreamError(f"{names[j]}: frame {pts + f} decodes to "
                                      f"{previous[j]!r}, outside +-2**40")
-            frames.append(FrameParams(pts + f, previous[:N_POSE].copy(), previous[N_POSE:].copy()))
+            was_open = tuple(now_open)
+            segments = tuple(previous[lo:hi].copy() if o else None
+                             for (lo, hi), o in zip(t.segment_slices, now_open))
+            frames.append(FrameParams(pts + f, previous[:N_POSE].copy(),
+                                      previous[N_POSE:core].copy(), segments))
         dec.finish(1)
-        return frames, _State(probs, previous, pts + n_frames - 1, q, (seq + 1) % 128)
+        return frames, _State(probs, previous, pts + n_frames - 1, q, (seq + 1) % 128, was_open)
 
 
 # ---------------------------------------------------------------- the stream file
@@ -446,6 +579,7 @@ def read_stream(path: str | os.PathLike) -> tuple[StreamHeader, list[bytes]]:
 
 
 __all__ = ["MAGIC", "VERSION", "N_POSE", "MAX_FRAMES_PER_PACKET", "MAX_PACKET_BYTES",
-           "FrameParams", "Packet", "StreamHeader", "StreamTables", "Decoder",
+           "MAX_SEGMENTS", "FrameParams", "Packet", "SegmentCoding", "StreamHeader", "StreamTables",
+           "Decoder", "segment_variances_of",
            "parse_header", "header_size", "initial_contexts", "stream_bytes", "write_stream",
            "split_stream", "read_stream", "component_names"]

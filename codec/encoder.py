@@ -2,7 +2,7 @@
 
     encoder = Encoder(settings)               # settings: ratecontrol.plan_stream(...)
     header = encoder.header                   # send or write this first
-    for frame in frames:                      # FrameParams(pts, pose, c)
+    for frame in frames:                      # FrameParams(pts, pose, c[, segments])
         for packet in encoder.encode(frame):  # zero or more packets per frame
             ...
     for packet in encoder.encode(None):       # flush
@@ -34,9 +34,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from facecast.codec import entropy
-from facecast.codec.bitstream import (CTX_FRAMES, CTX_GAP, CTX_Q_CHANGE, MAX_FRAMES_PER_PACKET,
-                                      N_POSE, PTS_K, VALUE_LIMIT, FrameParams, Packet, StreamHeader,
-                                      StreamTables, component_names, initial_contexts)
+from facecast.codec.bitstream import (CTX_FRAMES, CTX_GAP, CTX_Q_CHANGE, CTX_SEGMENT_OPEN,
+                                      MAX_FRAMES_PER_PACKET, N_POSE, PTS_K, VALUE_LIMIT, FrameParams,
+                                      Packet, StreamHeader, StreamTables, component_names,
+                                      initial_contexts)
 from facecast.codec.quantise import STEP_CODES, reconstruct
 from facecast.errors import BitstreamError
 
@@ -52,6 +53,7 @@ class EncoderSettings:
 
     header: StreamHeader
     variances: np.ndarray              # the model's combined variances (classes derive from them)
+    segment_variances: tuple = ()      # the model's per-segment weight variances, if it has segments
     intra_interval: int = 13           # frames from one intra frame to the next (0.52 s at 25 fps)
     frames_per_packet: int = 5
     rounding: float = 0.35             # index = floor(|r| + offset + rounding): < 0.5 is a dead zone
@@ -81,6 +83,7 @@ class _CoderState:
     previous: np.ndarray
     last_pts: int
     q: int
+    was_open: tuple[bool, ...] = ()
 
 
 def stream_file_bytes(packet_bytes: int) -> int:
@@ -97,12 +100,12 @@ class Encoder:
         # for the packet starting at a given pts, e.g. from ratecontrol.fit_windows.
         self.q_schedule = dict(q_schedule or {})
         self.header = settings.header
-        self.tables = StreamTables.of(settings.header, settings.variances)
+        self.tables = StreamTables.of(settings.header, settings.variances, settings.segment_variances)
         self.n_c = settings.header.n_c
-        self.names = component_names(self.n_c)
+        self.names = component_names(self.n_c, [s.n for s in settings.header.segments])
         self.rate = float(settings.header.rate)
         self._state: _CoderState | None = None       # None: the next packet must be intra
-        self._buffer: list[tuple[int, np.ndarray]] = []
+        self._buffer: list[tuple[int, np.ndarray, tuple[bool, ...]]] = []
         self._buffer_intra = False
         self._last_intra_pts: int | None = None       # of the last intra packet sent
         self._last_input_pts: int | None = None
@@ -126,7 +129,7 @@ class Encoder:
         """Take one frame (or ``None`` to flush); return the packets that are complete."""
         if frame is None:
             return self._flush(final=True)
-        pts, values = self._check_frame(frame)
+        pts, values, opens = self._check_frame(frame)
         out = []
         if self._buffer and (pts != self._buffer[-1][0] + 1
                              or (not self._buffer_intra and self._intra_due(pts))):
@@ -134,7 +137,7 @@ class Encoder:
         if not self._buffer:
             # No state (the start, or a dropped intra packet): this packet must be intra.
             self._buffer_intra = self._state is None or self._intra_due(pts)
-        self._buffer.append((pts, values))
+        self._buffer.append((pts, values, opens))
         if len(self._buffer) == self.settings.frames_per_packet:
             out += self._flush()
         return out
@@ -142,7 +145,7 @@ class Encoder:
     def _intra_due(self, pts: int) -> bool:
         return self._last_intra_pts is None or pts - self._last_intra_pts >= self.settings.intra_interval
 
-    def _check_frame(self, frame: FrameParams) -> tuple[int, np.ndarray]:
+    def _check_frame(self, frame: FrameParams) -> tuple[int, np.ndarray, tuple[bool, ...]]:
         pts = frame.pts
         if isinstance(pts, bool) or not isinstance(pts, (int, np.integer)) or pts < 0:
             raise BitstreamError(f"frame.pts: {pts!r} must be a whole number >= 0")
@@ -153,13 +156,25 @@ class Encoder:
         c = np.array(frame.c, dtype=np.float64).ravel()
         if pose.shape != (N_POSE,):
             raise BitstreamError(f"frame.pose: expected {N_POSE} values, got {pose.size}")
-        values = np.zeros(N_POSE + self.n_c)
+        values = np.zeros(len(self.names))
         values[:N_POSE] = pose
         values[N_POSE:N_POSE + min(len(c), self.n_c)] = c[:self.n_c]
+        segments = tuple(getattr(frame, "segments", ()) or ())
+        slices = self.tables.segment_slices
+        if len(segments) > len(slices):
+            raise BitstreamError(f"frame {pts}: {len(segments)} segments given, the stream carries "
+                                 f"{len(slices)}")
+        opens = []
+        for s, (lo, hi) in enumerate(slices):
+            w = segments[s] if s < len(segments) else None
+            opens.append(w is not None)
+            if w is not None:
+                w = np.asarray(w, dtype=np.float64).ravel()
+                values[lo:lo + min(len(w), hi - lo)] = w[:hi - lo]   # beyond the coded n: dropped
         if not np.all(np.abs(values) < VALUE_LIMIT / 2):
             raise BitstreamError(f"frame {pts}: parameters must be finite and below 2**39")
         self._last_input_pts = pts
-        return pts, values
+        return pts, values, tuple(opens)
 
     # ------------------------------------------------------------ packets
 
@@ -216,7 +231,7 @@ class Encoder:
         if intra:
             self._last_intra_pts = frames[0][0]
         self._state = state
-        for (pts, _), r in zip(frames, recon):
+        for (pts, _, _), r in zip(frames, recon):
             self.reconstructions[pts] = r
         self._sent.append((send_time, stream_file_bytes(len(data))))
         self._sent = [(t, b) for t, b in self._sent if t > send_time - 1.0 - 1e-9]
@@ -229,15 +244,16 @@ class Encoder:
         self.stats["bytes"] += len(data)
         return packet
 
-    def _rdo(self, enc, probs, base, rice, r, v, offset):
-        """Choose each index by rate and distortion, coding it at once (its contexts adapt in turn)."""
+    def _code_residuals(self, enc, probs, components, base, rice, r, v, offset, hold) -> None:
+        """Code the residuals of ``components``, choosing each by rate and distortion if
+        the settings ask (at once, since its contexts adapt in turn); ``v`` is updated."""
         mu = self.settings.rdo
-        out = v.copy()
-        for j, (rj, vj) in enumerate(zip(r.tolist(), v.tolist())):
-            vj = _rdo_choose(probs, base[j], rice[j], rj, vj, offset, mu)
-            out[j] = vj
+        for j in components:
+            vj = int(v[j])
+            if mu > 0 and not hold:
+                vj = _rdo_choose(probs, base[j], rice[j], float(r[j]), vj, offset, mu)
+                v[j] = vj
             entropy.encode_residual(enc, probs, base[j], rice[j], vj)
-        return out
 
     def _encode_packet(self, frames, intra: bool, dq: int, hold: bool):
         """(bytes, state after, reconstructions) of ``frames``; the encoder's state is untouched."""
@@ -252,6 +268,7 @@ class Encoder:
             entropy.encode_exp_golomb_k(enc, first_pts, PTS_K)
             entropy.encode_signed(enc, q)
             previous = t.intra_origin
+            was_open = (False,) * len(t.segment_slices)
         else:
             probs = list(state.contexts)
             gap = first_pts - state.last_pts - 1
@@ -263,31 +280,41 @@ class Encoder:
             if q != state.q:
                 entropy.encode_signed(enc, q - state.q)
             previous = state.previous
+            was_open = state.was_open
         entropy.encode_tree(enc, probs, CTX_FRAMES, len(frames) - 1, 4)
         steps = t.steps(q)
         offset = t.offset
+        core = range(t.n_core)
         recon = []
-        for f, (_, x) in enumerate(frames):
+        for f, (_, x, now_open) in enumerate(frames):
             first_intra = intra and f == 0
-            base = t.intra_base if first_intra else t.pred_base
-            rice = t.intra_rice if first_intra else t.pred_rice
-            predicted = t.intra_origin if first_intra else t.rho * previous
-            if hold and not first_intra:
+            held = hold and not first_intra
+            if held:
+                now_open = was_open            # hold the last frame: segments stay as they were
+            mask = t.predicted_mask(first_intra, was_open, now_open)
+            predicted = np.where(mask, t.rho * previous, t.intra_origin)
+            r = (x - predicted) / steps
+            if held:
                 v = np.zeros(len(x), dtype=np.int64)
             else:
-                r = (x - predicted) / steps
                 rounding = 0.5 if s.rdo > 0 else s.rounding
                 v = (np.sign(r) * np.floor(np.abs(r) + offset + rounding)).astype(np.int64)
                 np.clip(v, -INDEX_LIMIT, INDEX_LIMIT, out=v)
-                if s.rdo > 0:
-                    v = self._rdo(enc, probs, base, rice, r, v, offset)
-            if s.rdo <= 0 or hold:
-                for j, vj in enumerate(v.tolist()):
-                    entropy.encode_residual(enc, probs, base[j], rice[j], vj)
-            previous = reconstruct(predicted, v, steps, offset)
+            v *= t.coded_mask(now_open)
+            base = t.intra_base if first_intra else t.pred_base
+            rice = t.intra_rice if first_intra else t.pred_rice
+            self._code_residuals(enc, probs, core, base, rice, r, v, offset, held)
+            for seg, (lo, hi) in enumerate(t.segment_slices):
+                enc.bit(probs, CTX_SEGMENT_OPEN + seg, int(now_open[seg]))
+                if now_open[seg]:
+                    base = t.pred_base if mask[lo] else t.intra_base
+                    rice = t.pred_rice if mask[lo] else t.intra_rice
+                    self._code_residuals(enc, probs, range(lo, hi), base, rice, r, v, offset, held)
+            previous = reconstruct(predicted, v, steps, offset) * t.coded_mask(now_open)
             recon.append(previous)
+            was_open = tuple(now_open)
         data = enc.finish()
-        return data, _CoderState(probs, previous, frames[-1][0], q), recon
+        return data, _CoderState(probs, previous, frames[-1][0], q, was_open), recon
 
 
 def _rdo_choose(probs, base, k, r: float, v: int, offset: float, mu: float) -> int:
@@ -315,9 +342,12 @@ def encode_all(settings: EncoderSettings, frames,
     return encoder, packets
 
 
-def frames_of(pose: np.ndarray, c: np.ndarray, first_pts: int = 0) -> list[FrameParams]:
-    """FrameParams for arrays pose (n, 4) and c (n, t), pts counting from ``first_pts``."""
-    return [FrameParams(first_pts + i, pose[i], c[i]) for i in range(len(pose))]
+def frames_of(pose: np.ndarray, c: np.ndarray, first_pts: int = 0,
+              segments=None) -> list[FrameParams]:
+    """FrameParams for arrays pose (n, 4) and c (n, t), pts counting from ``first_pts``;
+    ``segments``, if given, holds per frame a tuple of per-segment weights or None."""
+    return [FrameParams(first_pts + i, pose[i], c[i], () if segments is None else tuple(segments[i]))
+            for i in range(len(pose))]
 
 
 __all__ = ["Encoder", "EncoderSettings", "encode_all", "frames_of", "stream_file_bytes"]

@@ -24,10 +24,12 @@ from types import SimpleNamespace
 import numpy as np
 
 from facecast.codec import entropy
-from facecast.codec.bitstream import (Decoder, FrameParams, StreamHeader, split_stream,
-                                      stream_bytes)
+import dataclasses
+
+from facecast.codec.bitstream import (Decoder, FrameParams, SegmentCoding, StreamHeader,
+                                      split_stream, stream_bytes)
 from facecast.codec.build import build_model
-from facecast.codec.encoder import encode_all
+from facecast.codec.encoder import encode_all, frames_of
 from facecast.codec.model import project
 from facecast.codec.modelio import load_model, save_model
 from facecast.codec.ratecontrol import plan_stream, Sequence
@@ -57,8 +59,27 @@ def synthetic_model_and_params():
 
 
 def frames_dict(frames: list[FrameParams]) -> list[dict]:
-    return [{"pts": f.pts, "pose": [float(x) for x in f.pose], "c": [float(x) for x in f.c]}
-            for f in frames]
+    out = []
+    for f in frames:
+        d = {"pts": f.pts, "pose": [float(x) for x in f.pose], "c": [float(x) for x in f.c]}
+        if f.segments:
+            d["segments"] = [None if w is None else [float(x) for x in w] for w in f.segments]
+        out.append(d)
+    return out
+
+
+# The segment stream: two made-up segments (3 and 2 weights) on the same model, so a
+# decoder's segment paths are pinned down without a multi-segment model file.
+SEGMENT_VARIANCES = ([4.0, 1.0, 0.25], [9.0, 0.5])
+
+
+def segment_weights(n: int) -> list[tuple]:
+    """Per frame, each segment's weights or None: segment 0 open in runs that start in
+    intra and in predicted frames, segment 1 open every other frame (so it reopens)."""
+    rng = np.random.default_rng(7)
+    walk = [np.cumsum(rng.normal(0, 0.4, (n, len(v))), axis=0) * np.sqrt(v) for v in SEGMENT_VARIANCES]
+    return [(walk[0][i] if i % 7 in (0, 1, 2, 4) else None,
+             walk[1][i] if i % 2 else None) for i in range(n)]
 
 
 def header_with(header: bytes, offset: int, value: bytes) -> bytes:
@@ -131,7 +152,10 @@ def main() -> int:
         ("header", "truncated", header[:30], [], "header: truncated"),
         ("header", "CRC mismatch (a step code changed)",
          header[:27] + bytes([header[27] ^ 1]) + header[28:], [], "crc"),
-        ("header", "segments present", header_with(header, 26, b"\x01"), [], "n_segments"),
+        ("header", "more than 8 segments", header_with(header, 26, b"\x09"), [], "n_segments"),
+        ("header", "segments the model lacks",
+         dataclasses.replace(settings.header, segments=(SegmentCoding(100, (1,)),)).to_bytes(), [],
+         "n_segments"),
         ("header", "offset above 32", header_with(header, 44, b"\x21"), [], "offset_code"),
         ("header", "rate 0 fps", header_with(header, 21, b"\x00\x00"), [], "rate"),
         ("header", "another model", header_with(header, 5, bytes(16)), [], "model_id"),
@@ -190,6 +214,34 @@ def main() -> int:
         cases.append({"what": what, "name": name, "hex": data.hex(), "decode_first": [],
                       "error_names": field})
     (HERE / "invalid.json").write_text(json.dumps(cases, indent=1) + "\n")
+
+    # The segment stream: the same frames, plus weights of two segments.
+    seg_header = dataclasses.replace(settings.header, segments=(
+        SegmentCoding(step_code=120, rho_codes=(3, 2, 1)), SegmentCoding(step_code=112, rho_codes=(0, 3))))
+    seg_key = SimpleNamespace(model_id=key.model_id, combined_variances=key.combined_variances,
+                              segment_variances=[np.array(v) for v in SEGMENT_VARIANCES])
+    seg_settings = dataclasses.replace(settings, header=seg_header,
+                                       segment_variances=tuple(seg_key.segment_variances))
+    weights = segment_weights(len(keep))
+    seg_frames = frames_of(seq.pose, seq.c, segments=weights)
+    seg_frames = [dataclasses.replace(f, pts=int(p)) for f, p in zip(seg_frames, keep)]
+    seg_encoder, seg_packets = encode_all(seg_settings, seg_frames, q_schedule)
+    seg_decoder = Decoder(seg_header.to_bytes(), seg_key)
+    seg_expected = []
+    for k, p in enumerate(seg_packets):
+        frames = seg_decoder.decode(p.data)
+        for f in frames:
+            flat = np.concatenate([f.pose, f.c] + [np.zeros(s.n) if w is None else w
+                                                   for w, s in zip(f.segments, seg_header.segments)])
+            assert np.array_equal(flat, seg_encoder.reconstructions[f.pts])
+        seg_expected.append({"seq": p.seq, "intra": p.intra, "frames": frames_dict(frames)})
+    assert any(w is not None for f in seg_expected for fr in f["frames"] for w in fr["segments"])
+    (HERE / "stream-segments.fcs").write_bytes(stream_bytes(seg_header, seg_packets))
+    (HERE / "expected-segments.json").write_text(json.dumps({
+        "stream_file": "stream-segments.fcs",
+        "segment_variances": [list(v) for v in SEGMENT_VARIANCES],
+        "note": "the model of model.json plus two made-up segments with these weight variances",
+        "packets": seg_expected}, indent=1) + "\n")
     print(f"wrote {len(packets)} packets ({sum(len(p.data) for p in packets)} bytes), "
           f"{len(cases)} invalid cases, header {len(header)} bytes, n_c {settings.header.n_c}",
           file=sys.stderr)
