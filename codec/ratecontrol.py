@@ -35,7 +35,8 @@ from fractions import Fraction
 
 import numpy as np
 
-from facecast.codec.bitstream import N_POSE, FrameParams, StreamHeader
+from facecast.codec.bitstream import (N_POSE, FrameParams, SegmentCoding, StreamHeader,
+                                      segment_variances_of)
 from facecast.codec.encoder import EncoderSettings, encode_all, stream_file_bytes
 from facecast.codec.quantise import (OFFSET_UNIT, RHO, STEP_TABLE, class_of_spread,
                                      nearest_step_code)
@@ -55,17 +56,21 @@ class Sequence:
     """Parameters of one clip: pose (n, 4) and c (n, t), at ``pts`` (default 0..n-1).
 
     ``duration`` is the clip's length in frame periods (default: to its last pts),
-    which the rate is measured over.
+    which the rate is measured over. ``segments``, for a multi-segment model, holds
+    per frame a tuple with each segment's weights, or None where it is closed.
     """
 
     pose: np.ndarray
     c: np.ndarray
     pts: np.ndarray | None = None
     duration: int | None = None
+    segments: list | None = None
 
     def frames(self) -> list[FrameParams]:
         pts = range(len(self.pose)) if self.pts is None else [int(p) for p in self.pts]
-        return [FrameParams(p, self.pose[i], self.c[i]) for i, p in enumerate(pts)]
+        segs = self.segments
+        return [FrameParams(p, self.pose[i], self.c[i], () if segs is None else tuple(segs[i]))
+                for i, p in enumerate(pts)]
 
     @property
     def n_periods(self) -> int:
@@ -145,6 +150,21 @@ def distortion_weights(model) -> np.ndarray:
     return np.concatenate([s[:N_POSE], np.full(model.t_combined, s[N_POSE])])
 
 
+def segment_distortion_weights(model) -> tuple[float, ...]:
+    """Face-region pixel MSE per unit squared error of each segment's weights.
+
+    A model may say (``segment_mse_weights``, e.g. measured by rendering); otherwise
+    c's weight stands in: a segment's appearance basis is orthonormal over its own
+    reference pixels, sampled at the face reference's density, so a unit of weight
+    moves about as much pixel energy as a unit of c.
+    """
+    n = len(segment_variances_of(model))
+    given = getattr(model, "segment_mse_weights", None)
+    if given is not None and len(given) == n:
+        return tuple(float(w) for w in given)
+    return (float(sensitivities(model)[N_POSE]),) * n
+
+
 # ---------------------------------------------------------------- water-filling and the bound
 
 
@@ -202,6 +222,36 @@ def fit_rho_codes(sample: list[Sequence], n_c: int) -> tuple[int, ...]:
     return tuple(codes)
 
 
+def fit_segment_rho_codes(sample: list[Sequence], segment_sizes) -> tuple[tuple[int, ...], ...]:
+    """Each segment weight's predictor, from consecutive frames where the segment is open."""
+    out = []
+    for s, size in enumerate(segment_sizes):
+        pairs = [(seq.segments[k - 1][s], seq.segments[k][s]) for seq in sample if seq.segments
+                 for k in range(1, len(seq.segments))
+                 if seq.segments[k - 1][s] is not None and seq.segments[k][s] is not None]
+        if not pairs:
+            out.append((DEFAULT_RHO_CODE,) * size)
+            continue
+        prev = np.array([np.asarray(p, np.float64)[:size] for p, _ in pairs])
+        cur = np.array([np.asarray(c, np.float64)[:size] for _, c in pairs])
+        err = np.array([((cur - r * prev) ** 2).sum(axis=0) for r in RHO])
+        out.append(tuple(int(i) for i in err.argmin(axis=0)))
+    return tuple(out)
+
+
+def _flat_segments(frame_segments, sizes) -> np.ndarray:
+    """A frame's segment weights laid out as the stream codes them (zeros where closed)."""
+    parts = []
+    for s, n in enumerate(sizes):
+        w = frame_segments[s] if s < len(frame_segments) else None
+        part = np.zeros(n)
+        if w is not None:
+            w = np.asarray(w, np.float64).ravel()[:n]
+            part[:len(w)] = w
+        parts.append(part)
+    return np.concatenate(parts) if parts else np.zeros(0)
+
+
 # ---------------------------------------------------------------- the plan
 
 
@@ -214,23 +264,44 @@ class Allocation:
     c_step_code: int
     pose_step_codes: tuple[int, int, int, int]
     distortion: float             # predicted face-region MSE added by quantisation
+    segment_n: tuple[int, ...] = ()            # weights kept per segment (at least 1)
+    segment_step_codes: tuple[int, ...] = ()
 
 
-def allocate(weights: np.ndarray, variances: np.ndarray, theta: float) -> Allocation:
-    """Reverse water-filling at level ``theta`` (pose always kept)."""
+def _kept_prefix(weighted: np.ndarray, theta: float) -> int:
+    kept = weighted > theta
+    return int(np.argmin(kept)) if not kept.all() else len(kept)
+
+
+def allocate(weights: np.ndarray, variances: np.ndarray, theta: float,
+             segment_weights=(), segment_variances=()) -> Allocation:
+    """Reverse water-filling at level ``theta`` (pose always kept).
+
+    A segment's weights enter the same water level: kept where weight times
+    variance is above it, each with the step that makes its distortion theta. The
+    segments' distortion is counted as if open in every frame (it is per open frame).
+    """
     wv = weights * variances
-    kept_c = wv[N_POSE:] > theta
-    n_c = int(np.argmin(kept_c)) if not kept_c.all() else len(kept_c)
+    n_c = _kept_prefix(wv[N_POSE:], theta)
     c_step = math.sqrt(12.0 * theta / weights[N_POSE])
     pose_steps = [math.sqrt(12.0 * theta / w) for w in weights[:N_POSE]]
     distortion = float(np.minimum(theta, wv[:N_POSE]).sum() + theta * n_c + wv[N_POSE + n_c:].sum())
+    seg_n, seg_codes = [], []
+    for w, var in zip(segment_weights, segment_variances):
+        swv = w * np.asarray(var, dtype=np.float64)
+        n = max(1, _kept_prefix(swv, theta))
+        seg_n.append(min(n, 255, len(swv)))
+        seg_codes.append(nearest_step_code(math.sqrt(12.0 * theta / w)))
+        distortion += float(np.minimum(theta, swv[:n]).sum() + swv[n:].sum())
     return Allocation(theta, n_c, nearest_step_code(c_step),
-                      tuple(nearest_step_code(s) for s in pose_steps), distortion)
+                      tuple(nearest_step_code(s) for s in pose_steps), distortion,
+                      tuple(seg_n), tuple(seg_codes))
 
 
 def make_settings(model, allocation: Allocation, rate: Fraction, pose_mean, pose_sd, pose_diff_sd,
                   rho_codes, intra_interval: int, frames_per_packet: int, rounding: float,
-                  offset_code: int, budget_bytes: int | None, meta: dict) -> EncoderSettings:
+                  offset_code: int, budget_bytes: int | None, meta: dict,
+                  segment_rho_codes=()) -> EncoderSettings:
     if not model.model_id:
         raise BitstreamError("model_id: the model has none; a stream names its model by the id "
                              "save_model gives it, so save (or load) the model first")
@@ -243,14 +314,17 @@ def make_settings(model, allocation: Allocation, rate: Fraction, pose_mean, pose
                                for s, st in zip(pose_sd, pose_steps)),
         pose_pred_class=tuple(min(class_of_spread(float(s) / st), 15)
                               for s, st in zip(pose_diff_sd, pose_steps)),
-        offset_code=offset_code, rho_codes=tuple(rho_codes[:allocation.n_c]))
+        offset_code=offset_code, rho_codes=tuple(rho_codes[:allocation.n_c]),
+        segments=tuple(SegmentCoding(code, tuple(rho[:n])) for n, code, rho in
+                       zip(allocation.segment_n, allocation.segment_step_codes, segment_rho_codes)))
     return EncoderSettings(header=header, variances=np.asarray(model.combined_variances),
+                           segment_variances=segment_variances_of(model),
                            intra_interval=intra_interval, frames_per_packet=frames_per_packet,
                            rounding=rounding, budget_bytes=budget_bytes, meta=meta)
 
 
 def measure_sample(settings: EncoderSettings, sample: list[Sequence],
-                   weights: np.ndarray) -> tuple[float, float]:
+                   weights: np.ndarray, segment_weights=()) -> tuple[float, float]:
     """(kbit/s, weighted distortion per frame) of the sample, one stream per sequence.
 
     The rate counts stream-file bytes, headers and lengths included, over the
@@ -258,17 +332,25 @@ def measure_sample(settings: EncoderSettings, sample: list[Sequence],
     encoder's reconstructions (what the decoder will output), in face-region MSE.
     """
     total_bytes, periods, sse, n = 0, 0, 0.0, 0
+    h = settings.header
+    sizes = [s.n for s in h.segments]
+    seg_w = np.repeat(np.asarray(segment_weights, np.float64), sizes) if sizes else np.zeros(0)
     for seq in sample:
-        encoder, packets = encode_all(settings, seq.frames())
+        frames = seq.frames()
+        encoder, packets = encode_all(settings, frames)
         total_bytes += encoder.header_bytes + sum(stream_file_bytes(len(p.data)) for p in packets)
         periods += seq.n_periods
         x = np.concatenate([seq.pose, seq.c], axis=1)
-        for frame, row in zip(seq.frames(), x):
+        for frame, row in zip(frames, x):
             r = encoder.reconstructions.get(frame.pts)
             if r is not None:
+                core = N_POSE + h.n_c
                 err = row.copy()
-                err[:len(r)] -= r
+                err[:core] -= r[:core]
                 sse += float((weights * err ** 2).sum())
+                if sizes:
+                    seg_err = _flat_segments(frame.segments, sizes) - r[core:]
+                    sse += float((seg_w * seg_err ** 2).sum())
                 n += 1
     kbps = 8.0 * total_bytes * float(settings.header.rate) / max(periods, 1) / 1000.0
     return kbps, sse / max(n, 1)
@@ -301,7 +383,10 @@ def plan_stream(model, kbps: float, rate: Fraction | float = 25, sample: list[Se
     if frames_per_packet is None:
         frames_per_packet = min(intra_interval, 16)
     weights = distortion_weights(model)
+    seg_var = segment_variances_of(model)
+    seg_weights = segment_distortion_weights(model)
     t = model.t_combined
+    seg_rho = fit_segment_rho_codes(sample or [], [min(255, len(v)) for v in seg_var])
     if sample:
         poses = np.concatenate([s.pose for s in sample])
         diffs = np.concatenate([np.diff(s.pose, axis=0) for s in sample if len(s.pose) > 1] or
@@ -327,24 +412,26 @@ def plan_stream(model, kbps: float, rate: Fraction | float = 25, sample: list[Se
     f0 = 0.5 if rdo > 0 else (rounding - 0.1) / 0.4
 
     def settings_at(theta: float, f: float, budget_bytes=budget) -> EncoderSettings:
-        alloc = allocate(weights, variances, theta)
+        alloc = allocate(weights, variances, theta, seg_weights, seg_var)
         rnd, mu = knobs(f)
         meta = {"kbps_target": kbps, "theta": theta, "n_c": alloc.n_c, "rounding": rnd, "rdo": mu,
                 "predicted_distortion_mse": alloc.distortion}
         s = make_settings(model, alloc, rate, pose_mean, pose_sd, pose_diff_sd, rho_codes,
-                          intra_interval, frames_per_packet, rnd, offset_code, budget_bytes, meta)
+                          intra_interval, frames_per_packet, rnd, offset_code, budget_bytes, meta,
+                          seg_rho)
         return EncoderSettings(**{**s.__dict__, "rdo": mu})
 
     def measure(theta: float, f: float) -> tuple[float, float]:
         """(kbps, weighted distortion) of the plan, without the limiter."""
         s = settings_at(theta, f, None)
         if sample:
-            return measure_sample(s, sample, weights)
+            return measure_sample(s, sample, weights, seg_weights)
         return gaussian_kbps(s, weights, variances, pose_diff_sd), s.meta["predicted_distortion_mse"]
 
     # 1. The water level, by bisection of log(theta): rate falls as theta rises.
     wv = weights * variances
-    lo, hi = math.log(wv.max() * 1e-7), math.log(wv.max() * 4)
+    top = max([wv.max()] + [w * float(np.max(v)) for w, v in zip(seg_weights, seg_var)])
+    lo, hi = math.log(top * 1e-7), math.log(top * 4)
     if measure(math.exp(hi), f0)[0] <= target:
         for _ in range(20):
             mid = 0.5 * (lo + hi)
@@ -410,6 +497,17 @@ def gaussian_kbps(settings: EncoderSettings, weights, variances, pose_diff_sd) -
     offset = h.offset_code / OFFSET_UNIT
     intra = sum(quantised_gaussian_bits(s / st, settings.rounding, offset) for s, st in zip(sd, steps))
     pred = sum(quantised_gaussian_bits(s / st, settings.rounding, offset) for s, st in zip(innovation, steps))
+    # Segments, without a sample to say how often they are open: half the frames,
+    # each weight coded like a c component of its variance and predictor.
+    for seg, var in zip(h.segments, settings.segment_variances):
+        step = STEP_TABLE[seg.step_code]
+        for v, r in zip(np.asarray(var, np.float64)[:seg.n], seg.rho_codes):
+            s = math.sqrt(v)
+            intra += 0.5 * quantised_gaussian_bits(s / step, settings.rounding, offset)
+            pred += 0.5 * quantised_gaussian_bits(s * math.sqrt(max(1 - RHO[r] ** 2, 0.04)) / step,
+                                                  settings.rounding, offset)
+        intra += 0.5                                   # the flag, about a bit a frame at worst
+        pred += 0.5
     p = 1.0 / settings.intra_interval
     bits_per_frame = p * intra + (1 - p) * pred
     packets_per_second = fps / settings.frames_per_packet
@@ -504,10 +602,12 @@ def plan_two_pass(model, kbps: float, sequence: Sequence, rate: Fraction | float
     best = (settings, fit_windows(settings, sequence))
     h = settings.header
     for finer in range(1, 4):
-        if min(h.c_step_code, *h.pose_step_codes) - finer < 0:
+        if min(h.c_step_code, *h.pose_step_codes, *(s.step_code for s in h.segments)) - finer < 0:
             break
         header = StreamHeader(**{**h.__dict__, "c_step_code": h.c_step_code - finer,
-                                 "pose_step_codes": tuple(q - finer for q in h.pose_step_codes)})
+                                 "pose_step_codes": tuple(q - finer for q in h.pose_step_codes),
+                                 "segments": tuple(SegmentCoding(s.step_code - finer, s.rho_codes)
+                                                   for s in h.segments)})
         candidate = EncoderSettings(**{**settings.__dict__, "header": header,
                                        "meta": dict(settings.meta)})
         schedule = fit_windows(candidate, sequence)
@@ -532,6 +632,7 @@ def plan_two_pass(model, kbps: float, sequence: Sequence, rate: Fraction | float
 
 
 __all__ = ["Sequence", "sensitivities", "distortion_weights", "water_level", "rd_bound",
-           "pose_statistics", "fit_rho_codes", "Allocation", "allocate", "plan_stream",
+           "pose_statistics", "fit_rho_codes", "fit_segment_rho_codes", "segment_distortion_weights",
+           "Allocation", "allocate", "plan_stream",
            "measure_sample", "gaussian_kbps", "quantised_gaussian_bits", "window_bytes",
            "fit_windows", "plan_two_pass"]

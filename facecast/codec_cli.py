@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from facecast.cli import _positive  # one argument checker for the whole CLI
+from facecast.cli import _emit, _positive  # one argument checker and printer for the whole CLI
 from facecast.params import ParamFileError, read_params, write_params  # noqa: F401 (re-exported)
 
 
@@ -206,13 +206,8 @@ def cmd_eval_codec(args) -> int:
     sample = training_sample(model, corpus, args.training_clips) if args.plan == "training" else None
     result = eval_codec(model, corpus, args.kbps, held_out=not args.all_clips, clips=args.clips,
                         plan=args.plan, training_sample=sample, intra_seconds=args.intra,
-                        frames_per_packet=args.frames_per_packet)
-    if args.json:
-        print(json.dumps(result))
-    else:
-        width = max(len(k) for k in result)
-        for key, value in result.items():
-            print(f"{key:>{width}}: {value}")
+                        frames_per_packet=args.frames_per_packet, progress=not args.quiet)
+    _emit(result, args.json)
     return 0
 
 
@@ -273,4 +268,5 @@ def add_eval_codec(eval_subparsers) -> None:
     e.add_argument("--training-clips", type=_positive, default=10,
                    help="training clips for --plan training (default 10)")
     e.add_argument("--track", action="store_true", help="track instead of using landmarks (issue 3)")
+    e.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     e.set_defaults(func=cmd_eval_codec)

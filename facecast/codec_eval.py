@@ -27,6 +27,7 @@ from facecast.codec.quantise import RHO
 from facecast.corpus import Clip, Corpus, iter_labelled_frames, read_landmarks
 from facecast.errors import CorpusError
 from facecast.evaluate import ErrorPool
+from facecast.progress import track
 
 
 @dataclass(frozen=True, eq=False)
@@ -88,7 +89,8 @@ def rd_bounds(model: Model, seq: Sequence, distortion: float) -> tuple[float, fl
 def eval_codec(model: Model, corpus: Corpus, kbps: float, held_out: bool = True,
                clips: int | None = None, plan: str = "two-pass",
                training_sample: list[Sequence] | None = None, intra_seconds: float = 0.5,
-               frames_per_packet: int | None = None, render_frames: bool = True) -> dict:
+               frames_per_packet: int | None = None, render_frames: bool = True,
+               progress: bool = False) -> dict:
     """Encode every clip at ``kbps``, decode, and measure (the figures of ``facecast eval codec``).
 
     plan : "two-pass" plans each clip from itself and fits every second into the
@@ -111,7 +113,9 @@ def eval_codec(model: Model, corpus: Corpus, kbps: float, held_out: bool = True,
     worst_second, n_c, enc_seconds, dec_seconds = 0.0, [], 0.0, 0.0
     sse, bound_bits, innovation_bits = 0.0, 0.0, 0.0
     fps = 25.0
-    for item in clip_params(model, corpus, keep_images=render_frames):
+    clips = track(clip_params(model, corpus, keep_images=render_frames), f"codec at {kbps:g} kbit/s",
+                  total=len(corpus.clips), enabled=progress)
+    for item in clips:
         seq = item.sequence
         if shared is None:
             settings, schedule = plan_two_pass(model, kbps, seq, intra_seconds=intra_seconds,
