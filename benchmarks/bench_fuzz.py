@@ -3,7 +3,8 @@
 Every input must either decode or raise BitstreamError; anything else (IndexError,
 struct.error, OverflowError, a hang) is a "foreign" exception and is counted,
 with the first few inputs that caused one. The streams fuzzed are the spec's test
-vectors and a longer synthetic stream with 24 c components, several frames per
+vectors (the plain stream and the one with two segments opening and closing) and a
+longer synthetic stream with 24 c components, several frames per
 packet and predicted packets; mutated packets are decoded both cold and after
 their valid predecessors (so predicted-packet paths are reached).
 
@@ -39,6 +40,16 @@ def vector_stream():
     header = (VECTORS / "header.bin").read_bytes()
     _, packets = split_stream((VECTORS / "stream.fcs").read_bytes())
     return key, header, packets
+
+
+def segment_vector_stream():
+    """The spec's stream with two segments opening and closing."""
+    info = json.loads((VECTORS / "model.json").read_text())
+    seg = json.loads((VECTORS / "expected-segments.json").read_text())
+    key = SimpleNamespace(model_id=info["model_id"], combined_variances=np.array(info["combined_variances"]),
+                          segment_variances=[np.array(v) for v in seg["segment_variances"]])
+    header, packets = split_stream((VECTORS / seg["stream_file"]).read_bytes())
+    return key, header.to_bytes(), packets
 
 
 def synthetic_stream(seed: int = 7):
@@ -85,7 +96,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     rng = random.Random(args.seed)
-    streams = [vector_stream(), synthetic_stream()]
+    streams = [vector_stream(), segment_vector_stream(), synthetic_stream()]
     counts = {"packets": 0, "packets_decoded": 0, "packets_rejected": 0, "headers": 0,
               "headers_rejected": 0, "files": 0, "files_rejected": 0, "foreign": 0}
     foreign_examples = []

@@ -140,3 +140,25 @@ def test_closed_segments_cost_one_flag_and_open_ones_cost_their_weights():
     n_open = size(EncoderSettings(**base), opened)
     assert n_plain <= n_closed <= n_plain + 8        # an adaptive flag: a few bits in 50 frames
     assert n_open > n_closed + 50
+
+
+@given(st.data())
+@settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_fuzz_mutated_segment_streams(data):
+    """Mutated segment headers, packets and stream files: decoded, or the codec's own error."""
+    from test_bitstream import decode_all, mutate
+    key, expected = segment_vector_key()
+    blob = (VECTORS / expected["stream_file"]).read_bytes()
+    header, packets = split_stream(blob)
+    if data.draw(st.booleans()):
+        k = data.draw(st.integers(0, len(packets) - 1))
+        packets = list(packets)
+        packets[k] = mutate(packets[k], data.draw)
+        decode_all(Decoder(header, key), packets)
+    else:
+        try:
+            header, packets = split_stream(mutate(blob, data.draw))
+            decoder = Decoder(header, key)
+        except BitstreamError:
+            return
+        decode_all(decoder, packets)
