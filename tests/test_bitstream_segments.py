@@ -19,6 +19,7 @@ from facecast.codec.bitstream import (MAX_SEGMENTS, Decoder, FrameParams, Segmen
 from facecast.codec.encoder import EncoderSettings, encode_all
 from facecast.codec.quantise import STEP_TABLE
 from facecast.errors import BitstreamError
+from test_bitstream import decode_all, mutate  # the same fuzzing as the plain stream's
 
 VECTORS = Path(__file__).resolve().parents[1] / "spec" / "vectors"
 
@@ -146,7 +147,6 @@ def test_closed_segments_cost_one_flag_and_open_ones_cost_their_weights():
 @settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 def test_fuzz_mutated_segment_streams(data):
     """Mutated segment headers, packets and stream files: decoded, or the codec's own error."""
-    from test_bitstream import decode_all, mutate
     key, expected = segment_vector_key()
     blob = (VECTORS / expected["stream_file"]).read_bytes()
     header, packets = split_stream(blob)
