@@ -29,21 +29,19 @@ which this issue may not make, would give ``Model`` an optional folded form and
 let ``codec/modelio.load_model`` read both formats, dispatching on meta
 ``format``: see benchmarks/codec_notes.md.)
 
-    python -m facecast.codec.compact MODEL -o CODEC_MODEL [--components N]
+    facecast compact MODEL -o CODEC_MODEL [--components N]
 """
 
 from __future__ import annotations
 
-import argparse
 import os
-import sys
 
 import numpy as np
 
 from facecast.codec.model import Model
 from facecast.codec.modelfile import read_model_file, write_model_file
 from facecast.codec.warp import make_reference_frame
-from facecast.errors import FacecastError, ModelError, ModelFileError
+from facecast.errors import ModelError, ModelFileError
 
 FORMAT = "facecast-codec-model"
 CONTENT_VERSION = 1
@@ -177,24 +175,3 @@ def load_any_model(path: str | os.PathLike) -> Model:
             if "meta 'format'" in str(second):
                 raise first from None              # neither: the full model's complaint
             raise
-
-
-def main(argv: list[str] | None = None) -> int:
-    from facecast.codec.modelio import load_model
-
-    ap = argparse.ArgumentParser(prog="python -m facecast.codec.compact", description=__doc__.split("\n")[0])
-    ap.add_argument("model")
-    ap.add_argument("-o", "--output", required=True)
-    ap.add_argument("--components", type=int, default=None, help="keep the first N c (default all)")
-    args = ap.parse_args(argv)
-    try:
-        model_id = save_compact(load_model(args.model), args.output, args.components)
-    except FacecastError as exc:
-        print(f"facecast: error: {exc}", file=sys.stderr)
-        return 2
-    print(f"{args.output}: codec model {model_id}, {os.path.getsize(args.output)} bytes", file=sys.stderr)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

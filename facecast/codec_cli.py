@@ -222,11 +222,31 @@ def _stream_options(p) -> None:
                    help="1..16; default one packet per intra period (latency = its length)")
 
 
+def cmd_compact(args) -> int:
+    import os
+
+    from facecast.codec.compact import save_compact
+    from facecast.codec.modelio import load_model
+
+    model_id = save_compact(load_model(args.model), args.output, args.components)
+    print(f"{args.output}: codec model {model_id}, {os.path.getsize(args.output):,} bytes, "
+          f"from {args.model}", file=sys.stderr)
+    return 0
+
+
 def add_commands(subparsers) -> None:
-    """Register ``encode`` and ``decode`` on the top-level subparsers."""
+    """Register ``encode``, ``decode`` and ``compact`` on the top-level subparsers."""
+    p = subparsers.add_parser("compact", help="write the codec model of a model file (float16 folded "
+                                              "basis, under 4 MB) for senders and receivers")
+    p.add_argument("model", help="a full model file (facecast build)")
+    p.add_argument("-o", "--output", required=True, help="codec model file to write")
+    p.add_argument("--components", type=_positive, default=None,
+                   help="keep only the first N combined parameters (default all)")
+    p.set_defaults(func=cmd_compact)
+
     p = subparsers.add_parser("encode", help="encode parameters (a corpus clip or a parameter file) "
                                              "into a stream file")
-    p.add_argument("model", help="a model file, or a codec model (python -m facecast.codec.compact)")
+    p.add_argument("model", help="a model file, or a codec model (facecast compact)")
     p.add_argument("input", help="a corpus folder (its landmarks give the parameters) or a .npz "
                                  "parameter file (pose, c, fps[, pts])")
     p.add_argument("-o", "--output", required=True, help="stream file to write (.fcs)")

@@ -363,3 +363,13 @@ def test_the_codec_model_is_small_and_renders_the_same(trained_model, tmp_path):
     diff = render(full, pose, c, background).astype(int) - render(compact, pose, c, background).astype(int)
     assert np.abs(diff).max() <= 2 and np.abs(diff).mean() < 0.05
     assert np.array_equal(compact.combined_variances, full.combined_variances)
+
+
+def test_compact_command_writes_a_codec_model_that_encodes(trained_model, tmp_path, capsys):
+    from facecast.codec.compact import load_any_model
+    out = tmp_path / "codec.fcm"
+    code, _, err = run(["compact", trained_model, "-o", out, "--components", 3], capsys)
+    assert code == 0, err
+    assert "codec model" in err and load_any_model(out).t_combined == 3
+    code, _, err = run(["compact", tmp_path / "missing.fcm", "-o", tmp_path / "x.fcm"], capsys)
+    assert code == 2 and "missing.fcm" in err and not (tmp_path / "x.fcm").exists()
