@@ -16,8 +16,12 @@ For each facecast point it reports the bitrate each other codec needs for the
 same PSNR (log-rate interpolation along its curve) and the ratio, where the
 curves overlap. Writes a JSON table and a PNG plot (matplotlib, Agg).
 
-    python benchmarks/bench_codec_rd.py [--model out/bench/build-100-mean.fcm] [--clips 10] \\
-        [--kbps 0.5 1 2 4 8] [-o out/bench/codec_rd]
+    python benchmarks/bench_codec_rd.py [--model out/bench/build-100-mean.fcm [MODEL ...]] \\
+        [--clips 10] [--kbps 0.5 1 2 4 8] [-o out/bench/codec_rd]
+
+With several models (say the 95 % model and a 99 % one, whose ceiling is higher), each
+gets its own curve and ratios, and the envelope (at each PSNR, the least rate any of
+them needs) is what a broadcaster choosing the model for its rate would get.
 """
 
 from __future__ import annotations
@@ -41,19 +45,19 @@ from _common import CORPUS, ROOT, need_corpus  # noqa: E402
 from facecast.codec.bitstream import Decoder, split_stream, stream_bytes  # noqa: E402
 from facecast.codec.encoder import encode_all  # noqa: E402
 from facecast.codec.model import render  # noqa: E402
-from facecast.codec.modelio import load_model  # noqa: E402
+from facecast.codec.compact import load_any_model as load_model  # noqa: E402
 from facecast.codec.ratecontrol import plan_two_pass  # noqa: E402
 from facecast.codec_eval import clip_params, held_out_corpus  # noqa: E402
-from facecast.corpus import iter_video, open_corpus  # noqa: E402
+from facecast.corpus import Corpus, iter_video, open_corpus  # noqa: E402
 from facecast.evaluate import psnr_from_mse, region_masks  # noqa: E402
 
 CROP_W, CROP_H = 128, 160
 FPS = 25
 CODECS = {
-    "libx264": ({"preset": "veryslow"}, "h264", "crf", [51, 45, 40, 36, 33, 30, 27, 24, 21, 18]),
+    "libx264": ({"preset": "veryslow"}, "h264", "crf", [51, 45, 40, 36, 33, 30, 27, 24, 21, 18, 15, 12]),
     "libx265": ({"preset": "slow", "x265-params": "log-level=error"}, "hevc", "crf",
-                [51, 45, 40, 36, 33, 30, 27, 24, 21, 18]),
-    "libsvtav1": ({"preset": "4"}, "libdav1d", "crf", [63, 58, 53, 48, 43, 38, 33, 28, 23]),
+                [51, 45, 40, 36, 33, 30, 27, 24, 21, 18, 15, 12]),
+    "libsvtav1": ({"preset": "4"}, "libdav1d", "crf", [63, 58, 53, 48, 43, 38, 33, 28, 23, 18, 13]),
 }
 
 
@@ -120,7 +124,8 @@ def interpolate_rate(curve: list[tuple[float, float]], psnr: float) -> float | N
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--corpus", default=str(CORPUS))
-    ap.add_argument("--model", default=str(ROOT / "out" / "bench" / "build-100-mean.fcm"))
+    ap.add_argument("--model", nargs="+", default=[str(ROOT / "out" / "bench" / "build-100-mean.fcm")],
+                    help="one or more model files (each its own curve)")
     ap.add_argument("--clips", type=int, default=10, help="held-out clips (default 10)")
     ap.add_argument("--kbps", type=float, nargs="+", default=[0.5, 1.0, 2.0, 4.0, 8.0])
     ap.add_argument("--codecs", nargs="+", default=list(CODECS))
@@ -131,15 +136,23 @@ def main() -> int:
     if args.replot:
         plot(json.loads(Path(args.output + ".json").read_text()), args.output + ".png")
         return 0
-    model = load_model(args.model)
-    corpus = held_out_corpus(model, open_corpus(need_corpus(Path(args.corpus))), args.clips)
-    ours = {k: Pool() for k in args.kbps}
-    unquantised = Pool()
+    models = [load_model(m) for m in args.model]
+    labels = [f"t={m.t_combined} ({100 * m.meta.get('combined_explained', m.meta.get('variance', 0)):.0f}%)"
+              for m in models]
+    if len(set(labels)) < len(labels):            # the same model size twice: name the files too
+        labels = [f"{Path(f).stem} {la}" for f, la in zip(args.model, labels)]
+    corpus = open_corpus(need_corpus(Path(args.corpus)))
+    for m in models:                              # clips held out of every model
+        corpus = held_out_corpus(m, corpus)
+    corpus = Corpus(corpus.root, corpus.clips[:args.clips])
+    ours = {(label, k): Pool() for label in labels for k in args.kbps}
+    unquantised = {label: Pool() for label in labels}
     theirs = {(name, v): Pool() for name in args.codecs for v in CODECS[name][3]}
     seconds = 0.0
     started = time.perf_counter()
-    for item in clip_params(model, corpus):
-        clip = item.clip
+    for clip in corpus.clips:
+        items = [next(iter(clip_params(m, Corpus(corpus.root, (clip,))))) for m in models]
+        item = items[0]
         video = list(iter_video(clip))                     # every frame, for the video codecs
         h, w = video[0].shape[:2]
         x0, y0 = crop_origin(item.landmarks, (h, w))
@@ -148,24 +161,25 @@ def main() -> int:
         masks = {p: region_masks(item.landmarks[i] - [x0, y0], (CROP_H, CROP_W))["face"]
                  for p, i in index.items()}
         seconds += len(video) / FPS
-        seq = item.sequence
-        for p, i in index.items():
-            plain = render(model, seq.pose[i], seq.c[i], video[p])[y0:y0 + CROP_H, x0:x0 + CROP_W]
-            unquantised.add(crops[p], plain, masks[p])
-        for kbps in args.kbps:
-            settings, schedule = plan_two_pass(model, kbps, seq)
-            _, packets = encode_all(settings, seq.frames(), schedule)
-            data = stream_bytes(settings.header, packets)
-            header, packet_bytes = split_stream(data)
-            decoder = Decoder(header, model)
-            decoded = {f.pts: f for pk in packet_bytes for f in decoder.decode(pk)}
-            ours[kbps].bytes += len(data)
-            last = None
-            for p in index:
-                f = decoded.get(p, last)
-                last = f
-                face = render(model, f.pose, f.c, video[p])[y0:y0 + CROP_H, x0:x0 + CROP_W]
-                ours[kbps].add(crops[p], face, masks[p])
+        for model, label, it in zip(models, labels, items):
+            seq = it.sequence
+            for p, i in index.items():
+                plain = render(model, seq.pose[i], seq.c[i], video[p])[y0:y0 + CROP_H, x0:x0 + CROP_W]
+                unquantised[label].add(crops[p], plain, masks[p])
+            for kbps in args.kbps:
+                settings, schedule = plan_two_pass(model, kbps, seq)
+                _, packets = encode_all(settings, seq.frames(), schedule)
+                data = stream_bytes(settings.header, packets)
+                header, packet_bytes = split_stream(data)
+                decoder = Decoder(header, model)
+                decoded = {f.pts: f for pk in packet_bytes for f in decoder.decode(pk)}
+                ours[(label, kbps)].bytes += len(data)
+                last = None
+                for p in index:
+                    f = decoded.get(p, last)
+                    last = f
+                    face = render(model, f.pose, f.c, video[p])[y0:y0 + CROP_H, x0:x0 + CROP_W]
+                    ours[(label, kbps)].add(crops[p], face, masks[p])
         for name in args.codecs:
             for value in CODECS[name][3]:
                 size, out = conventional(name, crops, value)
@@ -178,23 +192,42 @@ def main() -> int:
     def kbps_of(pool):
         return 8 * pool.bytes / seconds / 1000
 
-    table = {"facecast": [{"kbps_target": k, "kbps": round(kbps_of(p), 4), "psnr_db": round(p.psnr(), 3)}
-                          for k, p in ours.items()],
-             "facecast_unquantised_psnr_db": round(unquantised.psnr(), 3)}
+    curves = {label: [{"kbps_target": k, "kbps": round(kbps_of(ours[(label, k)]), 4),
+                       "psnr_db": round(ours[(label, k)].psnr(), 3)} for k in args.kbps] for label in labels}
+    table = {"facecast": curves[labels[0]], "facecast_models": curves,
+             "facecast_unquantised_psnr_db": round(unquantised[labels[0]].psnr(), 3),
+             "facecast_unquantised_by_model": {la: round(p.psnr(), 3) for la, p in unquantised.items()}}
     for name in args.codecs:
         table[name] = [{"crf": v, "kbps": round(kbps_of(theirs[(name, v)]), 3),
                         "psnr_db": round(theirs[(name, v)].psnr(), 3)} for v in CODECS[name][3]]
-    ratios = []
-    for point in table["facecast"]:
-        row = {"facecast_kbps": point["kbps"], "psnr_db": point["psnr_db"]}
-        for name in args.codecs:
-            rate = interpolate_rate([(q["kbps"], q["psnr_db"]) for q in table[name]], point["psnr_db"])
-            row[f"{name}_kbps"] = None if rate is None else round(rate, 3)
-            row[f"{name}_ratio"] = None if rate is None else round(rate / point["kbps"], 1)
-        ratios.append(row)
+
+    def ratio_rows(points):
+        rows = []
+        for point in points:
+            row = {"facecast_kbps": point["kbps"], "psnr_db": point["psnr_db"]}
+            for name in args.codecs:
+                rate = interpolate_rate([(q["kbps"], q["psnr_db"]) for q in table[name]], point["psnr_db"])
+                row[f"{name}_kbps"] = None if rate is None else round(rate, 3)
+                row[f"{name}_ratio"] = None if rate is None else round(rate / point["kbps"], 1)
+            rows.append(row)
+        return rows
+
+    # The envelope: every model's points, keeping those no other point beats on both
+    # rate and PSNR (what choosing the model for the rate gives).
+    every = [dict(p, model=la) for la in labels for p in curves[la]]
+    envelope, seen = [], set()
+    for p in sorted(every, key=lambda p: p["kbps"]):
+        beaten = any(q["kbps"] <= p["kbps"] and q["psnr_db"] > p["psnr_db"] for q in every)
+        if not beaten and (p["kbps"], p["psnr_db"]) not in seen:
+            envelope.append(p)
+            seen.add((p["kbps"], p["psnr_db"]))
     out = {"benchmark": "codec_rd", "clips": len(corpus.clips), "seconds_of_video": round(seconds, 2),
-           "crop": [CROP_W, CROP_H], "model_id": model.model_id, "t_combined": model.t_combined,
-           "table": table, "equal_psnr": ratios,
+           "crop": [CROP_W, CROP_H], "model_id": models[0].model_id, "t_combined": models[0].t_combined,
+           "models": [{"label": la, "file": f, "model_id": m.model_id, "t_combined": m.t_combined}
+                      for la, f, m in zip(labels, args.model, models)],
+           "table": table, "equal_psnr": ratio_rows(curves[labels[0]]),
+           "equal_psnr_by_model": {la: ratio_rows(curves[la]) for la in labels},
+           "envelope": [dict(r, model=p["model"]) for r, p in zip(ratio_rows(envelope), envelope)],
            "elapsed_s": round(time.perf_counter() - started, 1)}
     Path(args.output).parent.mkdir(parents=True, exist_ok=True)
     Path(args.output + ".json").write_text(json.dumps(out, indent=1) + "\n")
@@ -215,12 +248,17 @@ def plot(result: dict, path: str) -> None:
         if name in t:
             ax.plot([q["kbps"] for q in t[name]], [q["psnr_db"] for q in t[name]], marker=marker,
                     color=colour, label=name)
-    ax.plot([q["kbps"] for q in t["facecast"]], [q["psnr_db"] for q in t["facecast"]], marker="o",
-            color="black", linewidth=2, label="facecast (model-based)")
-    ax.axhline(t["facecast_unquantised_psnr_db"], color="black", linestyle=":", linewidth=1,
-               label="facecast, unquantised parameters")
-    # Each facecast point: how many times its rate the others need for its PSNR.
-    rows = result["equal_psnr"]
+    curves = t.get("facecast_models") or {"facecast": t["facecast"]}
+    unq = t.get("facecast_unquantised_by_model") or {"facecast": t["facecast_unquantised_psnr_db"]}
+    greys = ["black", "dimgray", "gray"]
+    for k, (label, curve) in enumerate(curves.items()):
+        colour = greys[k % len(greys)]
+        ax.plot([q["kbps"] for q in curve], [q["psnr_db"] for q in curve], marker="o" if k == 0 else "v",
+                color=colour, linewidth=2 if k == 0 else 1.3, label=f"facecast {label}")
+        ax.axhline(unq[label], color=colour, linestyle=":", linewidth=1,
+                   label=f"facecast {label}, unquantised")
+    # Each facecast point on the envelope: how many times its rate the others need.
+    rows = result.get("envelope") or result["equal_psnr"]
     for i, row in enumerate(rows):
         label = "\n".join(f"{n.replace('lib', '')} \u00d7{row[f'{n}_ratio']:g}" for n in styles
                           if row.get(f"{n}_ratio"))
