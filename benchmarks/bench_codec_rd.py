@@ -121,6 +121,42 @@ def interpolate_rate(curve: list[tuple[float, float]], psnr: float) -> float | N
     return None
 
 
+def ratio_rows(table: dict, codecs: list[str], points: list[dict]) -> list[dict]:
+    """For each facecast point, the rate each conventional codec needs for its PSNR, and the ratio."""
+    rows = []
+    for point in points:
+        row = {"facecast_kbps": point["kbps"], "psnr_db": point["psnr_db"]}
+        if "model" in point:
+            row["model"] = point["model"]
+        for name in codecs:
+            rate = interpolate_rate([(q["kbps"], q["psnr_db"]) for q in table[name]], point["psnr_db"])
+            row[f"{name}_kbps"] = None if rate is None else round(rate, 3)
+            row[f"{name}_ratio"] = None if rate is None else round(rate / point["kbps"], 1)
+        rows.append(row)
+    return rows
+
+
+def envelope_rows(table: dict, codecs: list[str]) -> list[dict]:
+    """Ratio rows of the envelope of the facecast curves: the points of each model that no
+    other model's curve reaches (log-rate interpolated) at a lower rate. That is what a
+    broadcaster who picks the model for the rate gets."""
+    curves = table.get("facecast_models") or {"facecast": table["facecast"]}
+    keep = []
+    for label, curve in curves.items():
+        for p in curve:
+            cheaper = False
+            for other, oc in curves.items():
+                if other == label:
+                    continue
+                rate = interpolate_rate([(q["kbps"], q["psnr_db"]) for q in oc], p["psnr_db"])
+                dominated = any(q["kbps"] <= p["kbps"] and q["psnr_db"] >= p["psnr_db"] for q in oc)
+                if dominated or (rate is not None and rate < p["kbps"]):
+                    cheaper = True
+            if not cheaper:
+                keep.append(dict(p, model=label))
+    return ratio_rows(table, codecs, sorted(keep, key=lambda p: p["kbps"]))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--corpus", default=str(CORPUS))
@@ -134,7 +170,11 @@ def main() -> int:
     ap.add_argument("--replot", action="store_true", help="only redraw OUTPUT.png from OUTPUT.json")
     args = ap.parse_args()
     if args.replot:
-        plot(json.loads(Path(args.output + ".json").read_text()), args.output + ".png")
+        result = json.loads(Path(args.output + ".json").read_text())
+        result["envelope"] = envelope_rows(result["table"], [n for n in CODECS if n in result["table"]])
+        Path(args.output + ".json").write_text(json.dumps(result, indent=1) + "\n")
+        plot(result, args.output + ".png")
+        print(json.dumps(result))
         return 0
     models = [load_model(m) for m in args.model]
     labels = [f"t={m.t_combined} ({100 * m.meta.get('combined_explained', m.meta.get('variance', 0)):.0f}%)"
@@ -201,33 +241,14 @@ def main() -> int:
         table[name] = [{"crf": v, "kbps": round(kbps_of(theirs[(name, v)]), 3),
                         "psnr_db": round(theirs[(name, v)].psnr(), 3)} for v in CODECS[name][3]]
 
-    def ratio_rows(points):
-        rows = []
-        for point in points:
-            row = {"facecast_kbps": point["kbps"], "psnr_db": point["psnr_db"]}
-            for name in args.codecs:
-                rate = interpolate_rate([(q["kbps"], q["psnr_db"]) for q in table[name]], point["psnr_db"])
-                row[f"{name}_kbps"] = None if rate is None else round(rate, 3)
-                row[f"{name}_ratio"] = None if rate is None else round(rate / point["kbps"], 1)
-            rows.append(row)
-        return rows
-
-    # The envelope: every model's points, keeping those no other point beats on both
-    # rate and PSNR (what choosing the model for the rate gives).
-    every = [dict(p, model=la) for la in labels for p in curves[la]]
-    envelope, seen = [], set()
-    for p in sorted(every, key=lambda p: p["kbps"]):
-        beaten = any(q["kbps"] <= p["kbps"] and q["psnr_db"] > p["psnr_db"] for q in every)
-        if not beaten and (p["kbps"], p["psnr_db"]) not in seen:
-            envelope.append(p)
-            seen.add((p["kbps"], p["psnr_db"]))
+    codecs = [n for n in CODECS if n in table]
     out = {"benchmark": "codec_rd", "clips": len(corpus.clips), "seconds_of_video": round(seconds, 2),
            "crop": [CROP_W, CROP_H], "model_id": models[0].model_id, "t_combined": models[0].t_combined,
            "models": [{"label": la, "file": f, "model_id": m.model_id, "t_combined": m.t_combined}
                       for la, f, m in zip(labels, args.model, models)],
-           "table": table, "equal_psnr": ratio_rows(curves[labels[0]]),
-           "equal_psnr_by_model": {la: ratio_rows(curves[la]) for la in labels},
-           "envelope": [dict(r, model=p["model"]) for r, p in zip(ratio_rows(envelope), envelope)],
+           "table": table, "equal_psnr": ratio_rows(table, codecs, curves[labels[0]]),
+           "equal_psnr_by_model": {la: ratio_rows(table, codecs, curves[la]) for la in labels},
+           "envelope": envelope_rows(table, codecs),
            "elapsed_s": round(time.perf_counter() - started, 1)}
     Path(args.output).parent.mkdir(parents=True, exist_ok=True)
     Path(args.output + ".json").write_text(json.dumps(out, indent=1) + "\n")
@@ -259,6 +280,9 @@ def plot(result: dict, path: str) -> None:
                    label=f"facecast {label}, unquantised")
     # Each facecast point on the envelope: how many times its rate the others need.
     rows = result.get("envelope") or result["equal_psnr"]
+    # Points at nearly the same rate (two models at one target): label the better one only.
+    rows = [r for r in rows if not any(abs(o["facecast_kbps"] / r["facecast_kbps"] - 1) < 0.05
+                                       and o["psnr_db"] > r["psnr_db"] for o in rows)]
     for i, row in enumerate(rows):
         label = "\n".join(f"{n.replace('lib', '')} \u00d7{row[f'{n}_ratio']:g}" for n in styles
                           if row.get(f"{n}_ratio"))
