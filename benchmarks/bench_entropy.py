@@ -33,7 +33,7 @@ from facecast.corpus import open_corpus
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--corpus", default=str(CORPUS))
-    ap.add_argument("--model", default=str(ROOT / "out" / "m100.fcm"))
+    ap.add_argument("--model", default=str(ROOT / "out" / "bench" / "build-100-mean.fcm"))
     ap.add_argument("--clips", type=int, default=10)
     ap.add_argument("--kbps", type=float, nargs="+", default=[1.0, 2.0])
     args = ap.parse_args()
