@@ -1,5 +1,8 @@
-"""Playback and output: rebuilt frames to files (and, later, to screens)."""
+"""Playback and output: rebuilt frames to files, to pipes and to a live page."""
 
+from facecast.player.liveview import LiveView
 from facecast.player.mp4 import VideoWriteError, write_mp4
+from facecast.player.playback import Player
+from facecast.player.timeline import Timeline
 
-__all__ = ["VideoWriteError", "write_mp4"]
+__all__ = ["LiveView", "Player", "Timeline", "VideoWriteError", "write_mp4"]

@@ -1,0 +1,126 @@
+"""100 receivers through one relay at 25 fps, without loss at the receivers (issue 5, point 6).
+
+``facecast serve`` loops a GRID stream (2 kbit/s, one frame per packet) into
+``facecast relay``; this process opens ``--receivers`` SUB sockets on the relay
+(lightweight receivers: one process, one poller; they count and check packets
+but do not decode or render, which 100 renderers on 2 cores could not do at 25
+fps). After every socket has its first packet, it listens for ``--seconds``; a
+receiver passes if every PACKET counter from its first to its last is there, in
+order, each byte-identical to the stream file's packet at that position.
+Arrival delay is measured against the publisher's send time in the envelope.
+
+    python benchmarks/bench_net_fanout.py [--receivers 100] [--seconds 20]
+
+Prints one JSON object and writes out/bench/net_fanout.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_net_common import OUT, relay, serve, stop, stream_file  # noqa: E402
+
+import numpy as np  # noqa: E402
+import zmq  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--receivers", type=int, default=100)
+    ap.add_argument("--seconds", type=float, default=20.0)
+    args = ap.parse_args(argv)
+
+    from facecast.codec.bitstream import read_stream
+    from facecast.net import wire
+
+    path = stream_file(2.0, 0.5)
+    _, expected = read_stream(path)
+    pproc, pinfo = serve(path)
+    rproc, rinfo = relay(pinfo["bound"])
+    ctx = zmq.Context()
+    socks = []
+    for _ in range(args.receivers):
+        s = ctx.socket(zmq.SUB)
+        s.setsockopt(zmq.LINGER, 0)
+        s.setsockopt(zmq.RCVHWM, 100000)
+        s.setsockopt(zmq.SUBSCRIBE, wire.TOPIC)
+        s.connect(rinfo["bound"])
+        socks.append(s)
+    poller = zmq.Poller()
+    for s in socks:
+        poller.register(s, zmq.POLLIN)
+    counters = [[] for _ in socks]
+    bad_bytes = [0] * len(socks)
+    malformed = [0] * len(socks)
+    delays_ms = []
+    index = {id(s): i for i, s in enumerate(socks)}
+    started = time.monotonic()
+    listen_from = None
+    try:
+        while True:
+            now = time.monotonic()
+            if listen_from is None and all(counters):
+                listen_from = now
+            if listen_from is not None and now - listen_from > args.seconds:
+                break
+            if now - started > args.seconds + 60:
+                raise SystemExit("receivers never all got a packet within 60 s")
+            for sock, _ in poller.poll(100):
+                i = index[id(sock)]
+                while True:
+                    try:
+                        frames = sock.recv_multipart(zmq.NOBLOCK)
+                    except zmq.Again:
+                        break
+                    try:
+                        msg = wire.parse_message(frames)
+                    except wire.WireError:
+                        malformed[i] += 1
+                        continue
+                    if msg.envelope.kind != wire.PACKET:
+                        continue
+                    n = msg.envelope.counter
+                    counters[i].append(n)
+                    if msg.packet != expected[n % len(expected)]:
+                        bad_bytes[i] += 1
+                    delays_ms.append(time.time_ns() / 1e6 - msg.envelope.send_us / 1e3)
+    finally:
+        for s in socks:
+            s.close(0)
+        ctx.term()
+        stop(rproc)
+        stop(pproc)
+    gaps = []
+    for c in counters:
+        c = np.array(c, dtype=np.int64)
+        gaps.append(int(np.sum(np.diff(c) - 1)) if len(c) > 1 else 0)
+    ok = [g == 0 and b == 0 and m == 0 and len(c) > 1 for g, b, m, c in
+          zip(gaps, bad_bytes, malformed, counters)]
+    received = [len(c) for c in counters]
+    result = {
+        "receivers": args.receivers, "seconds": args.seconds, "fps": 25,
+        "receivers_without_loss": sum(ok),
+        "packets_lost_total": int(sum(gaps)),
+        "packets_corrupt_total": int(sum(bad_bytes)),
+        "malformed_total": int(sum(malformed)),
+        "packets_per_receiver_min": min(received), "packets_per_receiver_max": max(received),
+        "packets_per_receiver_expected": int(args.seconds * 25),
+        "delay_ms_p50": round(float(np.percentile(delays_ms, 50)), 3),
+        "delay_ms_p99": round(float(np.percentile(delays_ms, 99)), 3),
+        "delay_ms_max": round(float(np.max(delays_ms)), 3),
+        "machine": "shared 2-core machine, loaded by other jobs; publisher and relay in their own "
+                   "processes, the 100 SUB sockets in this one (count and check, no rendering)",
+    }
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / "net_fanout.json").write_text(json.dumps(result, indent=1))
+    print(json.dumps(result))
+    return 0 if sum(ok) == args.receivers else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,160 @@
+"""The relay: one SUB in, one PUB out, and a model service answering from its cache.
+
+Fan-out to many receivers, or across networks, is a chain of relays. The relay
+forwards every well-formed message unchanged (envelope, counters and send times
+included, so receivers measure loss and latency end to end) with two exceptions:
+a malformed message is counted and dropped (it never reaches the receivers),
+and a HEADER's info map gets the relay's own model-service port, so receivers
+ask the relay, not the publisher, for the model. The first time the relay sees
+a model id it lacks, it fetches that model from upstream (in a thread; forwarding
+never waits), checks its hash and caches it; until then it answers "unknown
+model" and receivers ask again at the next HEADER.
+
+It is ZeroMQ's proxy pattern written out, rather than ``zmq.proxy``, because
+those two exceptions need to look inside messages.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import zmq
+
+from facecast.net import wire
+from facecast.net.models import ModelCache, ModelFetchError, answer_request, fetch_model
+from facecast.net.sockets import (MAX_BROADCAST_FRAME, MAX_REQUEST_FRAME, Curve, bind, configure,
+                                  connect, endpoint_host)
+
+__all__ = ["Relay"]
+
+
+class Relay:
+    def __init__(self, connect_endpoint: str, bind_endpoint: str, cache_dir=None,
+                 upstream_curve: Curve | None = None, downstream_curve: Curve | None = None,
+                 model_bind: str | None = None, upstream_model_endpoint: str | None = None,
+                 ctx: zmq.Context | None = None, log=None):
+        self.ctx = ctx or zmq.Context.instance()
+        self.upstream = connect_endpoint
+        self.upstream_curve = upstream_curve
+        self.upstream_model_endpoint = upstream_model_endpoint
+        self.cache = ModelCache(cache_dir)
+        self.log = log or (lambda text: None)
+        self.sub = self._subscribe()
+        self.pub = configure(self.ctx.socket(zmq.PUB), downstream_curve, server=True)
+        self.pub.setsockopt(zmq.SNDHWM, 10000)
+        self.endpoint = bind(self.pub, bind_endpoint)
+        self.models = configure(self.ctx.socket(zmq.ROUTER), downstream_curve, server=True,
+                                max_frame=MAX_REQUEST_FRAME)
+        if model_bind is None and self.endpoint.startswith("tcp://"):
+            model_bind = f"tcp://{endpoint_host(self.endpoint)}:*"
+        self.model_endpoint = bind(self.models, model_bind) if model_bind else None
+        self.model_port = int(self.model_endpoint.rsplit(":", 1)[1]) if self.model_endpoint else 0
+        self._memory: dict[str, bytes] = {}
+        self._fetching: set[str] = set()
+        self._lock = threading.Lock()
+        self.stats = {"forwarded": 0, "malformed": 0, "model_requests": 0, "models_fetched": 0,
+                      "fetch_errors": 0, "resubscribed": 0}
+
+    def _subscribe(self) -> zmq.Socket:
+        sub = configure(self.ctx.socket(zmq.SUB), self.upstream_curve, server=False,
+                        max_frame=MAX_BROADCAST_FRAME)
+        sub.setsockopt(zmq.RCVHWM, 10000)
+        sub.setsockopt(zmq.SUBSCRIBE, wire.TOPIC)
+        connect(sub, self.upstream)
+        return sub
+
+    def _lookup(self, model_id: str) -> bytes | None:
+        with self._lock:
+            data = self._memory.get(model_id)
+        if data is None:
+            data = self.cache.read(model_id)
+            if data is not None:
+                with self._lock:
+                    self._memory[model_id] = data
+        return data
+
+    def _fetch(self, model_id: str, endpoint: str) -> None:
+        try:
+            path = fetch_model(self.ctx, endpoint, model_id, self.cache, self.upstream_curve)
+            data = path.read_bytes()
+            with self._lock:
+                self._memory[model_id] = data
+            self.stats["models_fetched"] += 1
+            self.log(f"relay: cached model {model_id} from {endpoint}")
+        except (ModelFetchError, OSError) as exc:
+            self.stats["fetch_errors"] += 1
+            self.log(f"relay: {exc}")
+        finally:
+            with self._lock:
+                self._fetching.discard(model_id)
+
+    def _want_model(self, stream_header: bytes, info: dict) -> None:
+        model_id = stream_header[5:21].hex()
+        if self._lookup(model_id) is not None:
+            return
+        with self._lock:
+            if model_id in self._fetching:
+                return
+            self._fetching.add(model_id)
+        endpoint = self.upstream_model_endpoint
+        if endpoint is None:
+            port = info.get("model_port", 0)
+            if not port:
+                with self._lock:
+                    self._fetching.discard(model_id)
+                return
+            endpoint = f"tcp://{endpoint_host(self.upstream)}:{port}"
+        threading.Thread(target=self._fetch, args=(model_id, endpoint), daemon=True,
+                         name=f"relay-fetch-{model_id[:8]}").start()
+
+    def forward(self, frames: list[bytes]) -> None:
+        try:
+            msg = wire.parse_message(frames)
+        except wire.WireError:
+            self.stats["malformed"] += 1
+            return
+        if msg.envelope.kind == wire.HEADER:
+            self._want_model(msg.stream_header, msg.info)
+            info = dict(msg.info, model_port=self.model_port)
+            frames = wire.build_header_message(msg.envelope, msg.stream_header, info)
+        self.pub.send_multipart(frames)
+        self.stats["forwarded"] += 1
+
+    def run(self, stop: threading.Event | None = None, resubscribe_s: float = 2.0) -> dict:
+        """Forward until ``stop``; ``resubscribe_s`` of upstream silence reopens the SUB socket
+        (libzmq does not reconnect after dropping a peer for an oversized frame)."""
+        poller = zmq.Poller()
+        poller.register(self.sub, zmq.POLLIN)
+        poller.register(self.models, zmq.POLLIN)
+        last = time.monotonic()
+        while stop is None or not stop.is_set():
+            ready = dict(poller.poll(100))
+            if self.sub not in ready and time.monotonic() - last > resubscribe_s:
+                poller.unregister(self.sub)
+                self.sub.close(0)
+                self.sub = self._subscribe()
+                poller.register(self.sub, zmq.POLLIN)
+                self.stats["resubscribed"] += 1
+                last = time.monotonic()
+            if self.sub in ready:
+                last = time.monotonic()
+                for _ in range(1000):                  # drain, but let model requests in
+                    try:
+                        self.forward(self.sub.recv_multipart(zmq.NOBLOCK))
+                    except zmq.Again:
+                        break
+            if self.models in ready:
+                while True:
+                    try:
+                        frames = self.models.recv_multipart(zmq.NOBLOCK)
+                    except zmq.Again:
+                        break
+                    if len(frames) >= 3 and frames[1] == b"":
+                        self.models.send_multipart(frames[:2] + answer_request(frames[2:], self._lookup))
+                        self.stats["model_requests"] += 1
+        return dict(self.stats)
+
+    def close(self) -> None:
+        for s in (self.sub, self.pub, self.models):
+            s.close(0)

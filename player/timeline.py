@@ -1,0 +1,166 @@
+"""The jitter buffer and display clock: decoded frames in, parameter vectors at display times out.
+
+Clock. The first frame a session decodes (pts ``p0``, arriving at ``a``) anchors
+it: output frame ``k`` (``k0`` the first of the session, ``F`` the output rate) is
+due at ``a + delay + (k - k0) / F`` and shows stream time
+``s_k = p0 + (k - k0) * fps / F``, ``delay = jitter_frames / fps``. The display
+therefore follows the stream's time stamps exactly, whatever the arrival jitter,
+as long as frames arrive less than ``delay`` late; a restarted publisher (a new
+session) re-anchors and output frames continue without a jump in ``k``. A frame
+arriving more than half a frame earlier than the anchor predicts moves the anchor
+earlier (the first frame may have been delayed: a model fetched, a backlog), so
+the delay settles on the fastest path; the display then catches up by showing the
+frames now due at once (it never slows down to a later anchor: the jitter
+buffer and concealment handle late frames).
+
+Sampling at ``s``. If the frames on both sides of ``s`` (``floor`` and ``ceil``)
+were decoded, the interpolator fills between them (frame-rate conversion;
+exact at their own pts). Otherwise the frame is **concealed**: the interpolator
+gets the known frames nearest on each side, so a lost packet is filled from its
+neighbours once the next one has arrived (within the jitter buffer's delay), or,
+if nothing after ``s`` has arrived, extrapolated at most ``max_extrapolate``
+frames beyond the last decoded one and held there.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Timeline", "Sample"]
+
+_EPS = 1e-6
+
+
+@dataclass(frozen=True, eq=False)
+class Sample:
+    """A vector at one display time, and how it was made."""
+
+    index: int
+    stream_time: float
+    vector: np.ndarray
+    concealed: bool
+    newest_send_us: int | None     # send time of the newest decoded frame it used (latency)
+    due: float                     # when it should be shown (receiver clock)
+
+
+class Timeline:
+    """Decoded frames of the current session, and the display clock over them."""
+
+    def __init__(self, interpolator, rate: float, out_fps: float | None = None,
+                 jitter_frames: int = 3, max_extrapolate: float = 2.0, keep_frames: int = 32):
+        self.interp = interpolator
+        self.rate = float(rate)
+        self.out_fps = float(out_fps or rate)
+        self.delay = jitter_frames / self.rate
+        self.max_extrapolate = max_extrapolate
+        self.keep = keep_frames
+        self.frames: dict[int, tuple[np.ndarray, int]] = {}   # pts -> (vector, send_us)
+        self.session: int | None = None
+        self.anchor: tuple[float, int, int] | None = None      # (arrival, p0, k0)
+        self.next_index = 0
+        self.last_vector: np.ndarray | None = None
+        self.last_pts: int | None = None
+        self.reanchored = 0
+
+    def set_rate(self, rate: float, out_fps: float | None, jitter_frames: int) -> None:
+        self.rate = float(rate)
+        self.out_fps = float(out_fps or rate)
+        self.delay = jitter_frames / self.rate
+
+    def add(self, session: int, pts: int, vector: np.ndarray, send_us: int, arrival: float) -> None:
+        if session != self.session:                    # a restart: a new timeline, same output
+            self.session = session
+            self.frames.clear()
+            self.anchor = None
+            self.last_pts = None
+        if self.frames and len(next(iter(self.frames.values()))[0]) != len(vector):
+            self.frames.clear()                         # a new header changed n_c mid-session
+        if self.anchor is None:
+            self.anchor = (arrival, pts, self.next_index)
+        else:
+            if pts < self._stream_time(self.next_index) - self.keep:
+                return                                  # hopelessly late
+            # A frame that arrives earlier, against the stream clock, than the anchor says
+            # frames arrive: the anchor was set by a delayed frame (a backlog after the
+            # model loaded, a slow first hop). Move the display clock earlier to match,
+            # so latency is set by the fastest path, not by the first frame's luck.
+            a, p0, k0 = self.anchor
+            expected = a + (pts - p0) / self.rate
+            if arrival < expected - 0.5 / self.rate:
+                self.anchor = (a - (expected - arrival), p0, k0)
+                self.reanchored += 1
+        self.frames[pts] = (vector, send_us)
+        self.last_pts = pts if self.last_pts is None else max(self.last_pts, pts)
+        if len(self.frames) > 2 * self.keep:
+            horizon = self._stream_time(self.next_index) - self.keep
+            for p in [p for p in self.frames if p < horizon]:
+                del self.frames[p]
+
+    @property
+    def started(self) -> bool:
+        return self.anchor is not None or self.last_vector is not None
+
+    def _stream_time(self, k: int) -> float:
+        arrival, p0, k0 = self.anchor
+        return p0 + (k - k0) * self.rate / self.out_fps
+
+    def due_time(self, k: int | None = None) -> float | None:
+        """When output frame ``k`` (default the next) is due, or None before any frame."""
+        k = self.next_index if k is None else k
+        if self.anchor is None:
+            return None
+        arrival, p0, k0 = self.anchor
+        return arrival + self.delay + (k - k0) / self.out_fps
+
+    def pop(self) -> Sample | None:
+        """The next output frame (whether or not it is due yet); None before the first frame."""
+        if self.anchor is None:
+            if self.last_vector is None:
+                return None
+            # Between sessions (a publisher restarting): hold the last frame shown.
+            sample = Sample(self.next_index, math.nan, self.last_vector, True, None, math.nan)
+            self.next_index += 1
+            return sample
+        k = self.next_index
+        s = self._stream_time(k)
+        vector, concealed, newest = self.sample(s)
+        self.next_index += 1
+        self.last_vector = vector
+        return Sample(k, s, vector, concealed, newest, self.due_time(k))
+
+    def skip(self) -> None:
+        """Pass over the next output frame without showing it (the display fell behind)."""
+        if self.anchor is not None or self.last_vector is not None:
+            self.next_index += 1
+
+    def sample(self, s: float) -> tuple[np.ndarray, bool, int | None]:
+        """(vector at stream time s, concealed?, send time of the newest frame used)."""
+        lo, hi = math.floor(s + _EPS), math.ceil(s - _EPS)
+        known = self.frames
+        if lo in known and hi in known:
+            if lo == hi:
+                vector, send = known[lo]
+                return vector, False, send
+            concealed = False
+        else:
+            concealed = True
+        support = max(1, int(getattr(self.interp, "support", 2)))
+        window = self.keep
+        before = sorted(p for p in known if s - window <= p <= s + _EPS)[-(support + 1):]
+        after = sorted(p for p in known if s + _EPS < p <= s + window)[:support + 1]
+        points = before + after
+        if not points:
+            return self.last_vector, True, None
+        query = s
+        if not after:
+            # Nothing later has arrived: extrapolate a little, then hold.
+            query = min(s, before[-1] + self.max_extrapolate)
+        elif not before:
+            query = max(s, after[0] - self.max_extrapolate)
+        times = np.array(points, dtype=np.float64)
+        values = np.stack([known[p][0] for p in points])
+        vector = self.interp.interpolate(times, values, np.array([query]))[0]
+        return vector, concealed, (None if concealed else known[hi][1])
