@@ -237,7 +237,7 @@ def _read_pts_folder(folder: Path) -> np.ndarray:
 
 def _read_pts(path: Path) -> np.ndarray:
     """One iBUG/menpo .pts file as float64 (points, 2)."""
-    lines = _read_text(path).splitlines()
+    lines = read_text(path).splitlines()
     header: dict[str, str] = {}
     i = 0
     while i < len(lines) and lines[i].strip() != "{":
@@ -285,7 +285,7 @@ def _read_pts(path: Path) -> np.ndarray:
     return np.array(points, dtype=np.float64)
 
 
-def _read_text(path: Path) -> str:
+def read_text(path: Path) -> str:
     try:
         data = path.read_bytes()
     except OSError as e:
@@ -312,7 +312,7 @@ def read_alignment(path: str | Path) -> list[Word]:
     is one, else the first IntervalTier, and intervals with empty text dropped.
     """
     path = Path(path)
-    text = _read_text(path)
+    text = read_text(path)
     if path.suffix.lower() == ".textgrid" or text.lstrip().startswith("File type"):
         return _parse_textgrid(path, text)
     return _parse_align(path, text)
@@ -347,7 +347,7 @@ class _Flag(str):
     """A TextGrid ``<exists>``/``<absent>`` token, kept apart from quoted strings."""
 
 
-def _textgrid_tokens(path: Path, text: str) -> list[tuple[int, object]]:
+def textgrid_tokens(path: Path, text: str) -> list[tuple[int, object]]:
     """The values of a TextGrid, ignoring labels, as (line number, value).
 
     Values are float, str (a quoted string) or a ``<flag>``; labels such as
@@ -409,7 +409,7 @@ def _textgrid_tokens(path: Path, text: str) -> list[tuple[int, object]]:
 
 
 def _parse_textgrid(path: Path, text: str) -> list[Word]:
-    tokens = _textgrid_tokens(path, text)
+    tokens = textgrid_tokens(path, text)
     pos = 0
 
     def take(kind: type, what: str):
@@ -657,7 +657,7 @@ def read_labelled_list(path: str | Path) -> list[tuple[str, int]]:
     """(clip, frame) pairs from lines ``clip frame`` (0-based); ``#`` starts a comment."""
     path = Path(path)
     out = []
-    for n, line in enumerate(_read_text(path).splitlines(), 1):
+    for n, line in enumerate(read_text(path).splitlines(), 1):
         body = line.split("#", 1)[0]
         parts = body.split()
         if not parts:
