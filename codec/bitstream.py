@@ -267,8 +267,8 @@ def check_header_fields(h: StreamHeader) -> None:
     for s, seg in enumerate(h.segments):
         if not isinstance(seg, SegmentCoding):
             raise BitstreamError(f"segments[{s}]: must be a SegmentCoding")
-        if not 1 <= seg.n <= 255:
-            raise BitstreamError(f"segment[{s}].n: {seg.n} weights; 1..255")
+        if not 0 <= seg.n <= 255:
+            raise BitstreamError(f"segment[{s}].n: {seg.n} weights; 0..255")
         _check_ints(f"segment[{s}].step_code", [seg.step_code], 0, STEP_CODES - 1)
         _check_ints(f"segment[{s}].rho", seg.rho_codes, 0, len(RHO) - 1)
 
@@ -473,7 +473,8 @@ class Decoder:
                 v[j] = entropy.decode_residual(dec, probs, base[j], rice[j], names[j])
             now_open = []
             for s, (lo, hi) in enumerate(t.segment_slices):
-                is_open = bool(dec.bit(probs, CTX_SEGMENT_OPEN + s))
+                # A segment the stream does not carry (n = 0) has no flag: never open.
+                is_open = hi > lo and bool(dec.bit(probs, CTX_SEGMENT_OPEN + s))
                 now_open.append(is_open)
                 if is_open:
                     predicted_run = not first_intra and was_open[s]

@@ -167,7 +167,7 @@ class Encoder:
         opens = []
         for s, (lo, hi) in enumerate(slices):
             w = segments[s] if s < len(segments) else None
-            opens.append(w is not None)
+            opens.append(w is not None and hi > lo)          # n = 0: the stream does not carry it
             if w is not None:
                 w = np.asarray(w, dtype=np.float64).ravel()
                 values[lo:lo + min(len(w), hi - lo)] = w[:hi - lo]   # beyond the coded n: dropped
@@ -305,6 +305,8 @@ class Encoder:
             rice = t.intra_rice if first_intra else t.pred_rice
             self._code_residuals(enc, probs, core, base, rice, r, v, offset, held)
             for seg, (lo, hi) in enumerate(t.segment_slices):
+                if hi == lo:
+                    continue                   # not carried: no flag (spec, "Packet")
                 enc.bit(probs, CTX_SEGMENT_OPEN + seg, int(now_open[seg]))
                 if now_open[seg]:
                     base = t.pred_base if mask[lo] else t.intra_base

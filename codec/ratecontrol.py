@@ -264,7 +264,7 @@ class Allocation:
     c_step_code: int
     pose_step_codes: tuple[int, int, int, int]
     distortion: float             # predicted face-region MSE added by quantisation
-    segment_n: tuple[int, ...] = ()            # weights kept per segment (at least 1)
+    segment_n: tuple[int, ...] = ()            # weights kept per segment (0: not carried)
     segment_step_codes: tuple[int, ...] = ()
 
 
@@ -289,8 +289,8 @@ def allocate(weights: np.ndarray, variances: np.ndarray, theta: float,
     seg_n, seg_codes = [], []
     for w, var in zip(segment_weights, segment_variances):
         swv = w * np.asarray(var, dtype=np.float64)
-        n = max(1, _kept_prefix(swv, theta))
-        seg_n.append(min(n, 255, len(swv)))
+        n = min(_kept_prefix(swv, theta), 255)       # 0: the segment is not worth its flag
+        seg_n.append(n)
         seg_codes.append(nearest_step_code(math.sqrt(12.0 * theta / w)))
         distortion += float(np.minimum(theta, swv[:n]).sum() + swv[n:].sum())
     return Allocation(theta, n_c, nearest_step_code(c_step),
@@ -500,6 +500,8 @@ def gaussian_kbps(settings: EncoderSettings, weights, variances, pose_diff_sd) -
     # Segments, without a sample to say how often they are open: half the frames,
     # each weight coded like a c component of its variance and predictor.
     for seg, var in zip(h.segments, settings.segment_variances):
+        if seg.n == 0:
+            continue                                   # not carried: no flag either
         step = STEP_TABLE[seg.step_code]
         for v, r in zip(np.asarray(var, np.float64)[:seg.n], seg.rho_codes):
             s = math.sqrt(v)

@@ -69,7 +69,7 @@ def test_header_segment_fields_are_checked():
     with pytest.raises(BitstreamError, match="n_segments"):
         dataclasses.replace(base, segments=(SegmentCoding(100, (1,)),) * (MAX_SEGMENTS + 1)).to_bytes()
     with pytest.raises(BitstreamError, match=r"segment\[0\].n"):
-        dataclasses.replace(base, segments=(SegmentCoding(100, ()),)).to_bytes()
+        dataclasses.replace(base, segments=(SegmentCoding(100, (1,) * 256),)).to_bytes()
     with pytest.raises(BitstreamError, match=r"segment\[1\].rho"):
         dataclasses.replace(base, segments=(SegmentCoding(100, (1,)), SegmentCoding(100, (4,)))).to_bytes()
     good = dataclasses.replace(base, segments=(SegmentCoding(100, (1, 2, 3, 0, 1)),))
@@ -81,7 +81,7 @@ def test_header_segment_fields_are_checked():
             StreamHeader.from_bytes(data[:cut])
 
 
-segment_layouts = st.lists(st.tuples(st.integers(1, 6), st.integers(90, 170)), min_size=1, max_size=3)
+segment_layouts = st.lists(st.tuples(st.integers(0, 6), st.integers(90, 170)), min_size=1, max_size=3)
 
 
 @given(segment_layouts, st.integers(0, 10_000), st.integers(1, 16), st.integers(1, 20),
@@ -115,7 +115,7 @@ def test_round_trip_with_segments_opening_and_closing(layout, seed, per_packet, 
                                                     for w, s in zip(got.segments, segments)])
         assert np.array_equal(flat, encoder.reconstructions[f.pts])      # decoder == encoder
         for w_in, w_out, s in zip(f.segments, got.segments, segments):
-            assert (w_in is None) == (w_out is None)                     # flags survive
+            assert (w_in is None or s.n == 0) == (w_out is None)        # flags survive; n = 0: never open
             if w_in is not None:
                 step = STEP_TABLE[s.step_code]
                 assert np.all(np.abs(w_out - w_in[:s.n]) <= step * 1.5 + 1e-9)
