@@ -198,15 +198,17 @@ def cmd_eval_codec(args) -> int:
     from facecast.codec_eval import eval_codec, training_sample
     from facecast.corpus import open_corpus
 
-    if args.track:
-        raise ParamFileError("--track: there is no tracker yet (issue 3); the corpus landmarks "
-                             "give the parameters")
     model = load_model(args.model)
     corpus = open_corpus(args.corpus)
+    fitting = None
+    if args.track:
+        from facecast.track_cli import _fitting
+        fitting = _fitting(model, args.model, corpus, progress=not args.quiet)
     sample = training_sample(model, corpus, args.training_clips) if args.plan == "training" else None
     result = eval_codec(model, corpus, args.kbps, held_out=not args.all_clips, clips=args.clips,
                         plan=args.plan, training_sample=sample, intra_seconds=args.intra,
-                        frames_per_packet=args.frames_per_packet, progress=not args.quiet)
+                        frames_per_packet=args.frames_per_packet, progress=not args.quiet,
+                        fitting=fitting)
     _emit(result, args.json)
     return 0
 
@@ -287,6 +289,6 @@ def add_eval_codec(eval_subparsers) -> None:
                         "from training clips, live rate limiter")
     e.add_argument("--training-clips", type=_positive, default=10,
                    help="training clips for --plan training (default 10)")
-    e.add_argument("--track", action="store_true", help="track instead of using landmarks (issue 3)")
+    e.add_argument("--track", action="store_true", help="track each clip's video (facecast track) instead of using its landmarks")
     e.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     e.set_defaults(func=cmd_eval_codec)

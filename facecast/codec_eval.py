@@ -24,7 +24,7 @@ from facecast.codec.model import Model, project, render
 from facecast.codec.ratecontrol import (Sequence, distortion_weights, fit_rho_codes, plan_stream,
                                         plan_two_pass, rd_bound, window_bytes)
 from facecast.codec.quantise import RHO
-from facecast.corpus import Clip, Corpus, iter_labelled_frames, read_landmarks
+from facecast.corpus import Clip, Corpus, iter_labelled_frames, iter_video, read_landmarks
 from facecast.errors import CorpusError
 from facecast.evaluate import ErrorPool
 from facecast.progress import track
@@ -68,6 +68,25 @@ def clip_params(model: Model, corpus: Corpus, keep_images: bool = True):
                                                          len(read_landmarks(clip))))
 
 
+def tracked_clip_params(model: Model, corpus: Corpus, fitting, keep_images: bool = True):
+    """Like ``clip_params``, but pose and c come from tracking each clip's video from
+    scratch (issue 3's tracker); the corpus landmarks only choose the frames scored and
+    their face region. Every frame is tracked, so each starts from the one before."""
+    from facecast.track.video import track_frames
+
+    for clip in corpus.clips:
+        video = list(iter_video(clip))
+        truth = read_landmarks(clip)
+        tracked = track_frames(model, fitting, video)
+        rows = [i for i in range(min(len(tracked), len(truth))) if np.all(np.isfinite(truth[i]))]
+        if not rows:
+            continue
+        seq = Sequence(np.array([tracked[i].pose for i in rows]), np.array([tracked[i].c for i in rows]),
+                       np.array(rows), len(truth))
+        yield ClipParams(clip, [video[i] for i in rows] if keep_images else [],
+                         [truth[i] for i in rows], seq)
+
+
 def rd_bounds(model: Model, seq: Sequence, distortion: float) -> tuple[float, float]:
     """(memoryless, first-order) Gaussian R(D) in bits per frame of ``seq`` at ``distortion``.
 
@@ -90,12 +109,14 @@ def eval_codec(model: Model, corpus: Corpus, kbps: float, held_out: bool = True,
                clips: int | None = None, plan: str = "two-pass",
                training_sample: list[Sequence] | None = None, intra_seconds: float = 0.5,
                frames_per_packet: int | None = None, render_frames: bool = True,
-               progress: bool = False) -> dict:
+               progress: bool = False, fitting=None) -> dict:
     """Encode every clip at ``kbps``, decode, and measure (the figures of ``facecast eval codec``).
 
     plan : "two-pass" plans each clip from itself and fits every second into the
         budget; "training" plans once from ``training_sample`` (sequences of
         training clips) for every clip and relies on the live limiter.
+    fitting : a tracker's fitting model (facecast.track): the parameters come from
+        tracking the video instead of from the corpus landmarks (``--track``).
     """
     corpus = held_out_corpus(model, corpus, clips) if held_out else \
         Corpus(corpus.root, corpus.clips[:clips])
@@ -113,8 +134,9 @@ def eval_codec(model: Model, corpus: Corpus, kbps: float, held_out: bool = True,
     worst_second, n_c, enc_seconds, dec_seconds = 0.0, [], 0.0, 0.0
     sse, bound_bits, innovation_bits = 0.0, 0.0, 0.0
     fps = 25.0
-    clips = track(clip_params(model, corpus, keep_images=render_frames), f"codec at {kbps:g} kbit/s",
-                  total=len(corpus.clips), enabled=progress)
+    params = clip_params(model, corpus, keep_images=render_frames) if fitting is None else \
+        tracked_clip_params(model, corpus, fitting, keep_images=render_frames)
+    clips = track(params, f"codec at {kbps:g} kbit/s", total=len(corpus.clips), enabled=progress)
     for item in clips:
         seq = item.sequence
         if shared is None:
@@ -181,6 +203,7 @@ def eval_codec(model: Model, corpus: Corpus, kbps: float, held_out: bool = True,
         "rd_bound_kbps": round(bound_bits / duration / 1000, 4),
         "rd_bound_first_order_kbps": round(innovation_bits / duration / 1000, 4),
         "plan": plan,
+        "parameters": "landmarks" if fitting is None else "tracked",
         "encode_fps": round(frames / enc_seconds, 1) if enc_seconds else None,
         "decode_fps": round(frames / dec_seconds, 1) if dec_seconds else None,
         "model_id": model.model_id,
