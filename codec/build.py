@@ -8,6 +8,7 @@ so memory is the appearance matrix and one decoded clip, never the raw video.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -18,6 +19,7 @@ from facecast.codec.model import Model
 from facecast.codec.pca import PCA, modes_for, pca
 from facecast.codec.procrustes import (align_similarity_batch, generalised_procrustes, invert_pose,
                                       normalise_shape)
+from facecast.codec.segments import finish_segments, plan_segments, resolve_specs, sample_segments
 from facecast.codec.warp import ReferenceFrame, make_reference_frame, sample_frame, triangulate
 from facecast.corpus import Corpus, FrameReport, select_frames, iter_labelled_frames, read_landmarks
 from facecast.errors import ModelError
@@ -146,6 +148,7 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
                 reference: str = "mean", reference_params: Mapping[str, float] | None = None,
                 sub_variance: float | None = None, pca_method: str = "auto",
                 progress: bool = True, frames: Sequence[tuple[str, int]] | None = None,
+                segments: str = "whole", segment_params: Mapping[str, float] | None = None,
                 ) -> tuple[Model, FrameReport]:
     """Build the combined model of ``corpus``.
 
@@ -160,6 +163,9 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
         the quality, at the cost of a slower build and more parameters.
     pca_method : "auto", "gram" or "randomized" for the appearance PCA.
     frames : build from only these (clip, frame) pairs (``facecast build --labels``).
+    segments, segment_params : the segment-model plugin (plugins/segments.py) and its
+        parameters; each segment's appearance PCA is trained on the frames where
+        it is open (design paper 5.2.1).
     """
     if sub_variance is None:
         sub_variance = variance
@@ -170,6 +176,8 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
     shape_pca = pca(aligned.reshape(n, 2 * p), sub_variance, method="exact")
     area = float(np.mean([hull_area(s) for s in training.shapes[:: max(1, n // 500)]]))
     ref, params = make_reference(mean, reference, reference_params, area)
+    specs, seg_params = resolve_specs(segments, segment_params, p)
+    plans = plan_segments(specs, aligned, mean, ref.points)
     data = sample_appearance(corpus, ref, training, progress)
     app_pca = pca(data, sub_variance, method=pca_method,
                   label="appearance PCA" if progress else None)
@@ -199,8 +207,10 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
         "combined_variance_total": q_total,
         "combined_explained": float(q_var.sum() / q_total),
         "pca_method": pca_method,
-        "segments": "whole",
+        "segments": segments,
     }
+    if segments != "whole" or seg_params:
+        meta["segment_params"] = seg_params
     # The model's mean is the mean of the aligned shapes (so b_s = 0 is the mean
     # shape); new shapes are aligned to its unit-norm version, the Procrustes mean,
     # exactly as the training shapes were (Model.alignment_target).
@@ -225,4 +235,15 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
         training_poses=poses,
         training_frames=frame_refs,
     )
+    if plans:
+        # Pass 3, over the frames where a segment is open: each segment sampled where
+        # the decoder draws it, from the frame's own c (codec/segments.py).
+        c_all = np.concatenate([w_s * b_s, b_a], axis=1) @ q
+        wanted = sorted(set(np.concatenate([pl.open_rows for pl in plans]).tolist()))
+        row_of = {f: i for i, f in enumerate(training.frames)}
+        frames_iter = ((row_of[(clip, index)], image) for clip, index, image, _lm in
+                       iter_labelled_frames(corpus, progress=progress,
+                                            frames=[training.frames[i] for i in wanted]))
+        sample_segments(model, plans, frames_iter, poses, c_all)
+        model = dataclasses.replace(model, segments=finish_segments(plans, pca_method))
     return model, training.report

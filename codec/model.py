@@ -61,6 +61,10 @@ class Model:
     # decoder needs neither.
     training_poses: np.ndarray | None = None
     training_frames: np.ndarray | None = None
+    # Segment appearance models (codec/segments.py: Segment), in model order; empty for
+    # the conventional "whole" model. render() ignores them; segments.render_with_segments
+    # draws them over it.
+    segments: tuple[Any, ...] = ()
 
     @property
     def n_landmarks(self) -> int:
@@ -77,6 +81,28 @@ class Model:
     @property
     def t_combined(self) -> int:
         return self.combined_modes.shape[1]
+
+    @property
+    def segment_variances(self) -> tuple[np.ndarray, ...]:
+        """Each segment's weight variances, in model order (empty without segments)."""
+        return tuple(np.asarray(s.variances) for s in self.segments)
+
+    @property
+    def segment_mse_weights(self) -> tuple[float, ...] | None:
+        """Face-region MSE per unit squared of each segment's weights (None without segments).
+
+        For rate control: c's measured weight (ratecontrol.sensitivities) times the
+        segment's mean relative sensitivity (segments.relative_sensitivities), times
+        segments.CODEC_WEIGHT_FACTOR.
+        """
+        if not self.segments:
+            return None
+        from facecast.codec.bitstream import N_POSE
+        from facecast.codec.ratecontrol import sensitivities
+        from facecast.codec.segments import CODEC_WEIGHT_FACTOR, relative_sensitivities
+
+        c_weight = float(sensitivities(self)[N_POSE]) * CODEC_WEIGHT_FACTOR
+        return tuple(c_weight * float(np.mean(r)) for r in relative_sensitivities(self))
 
     @functools.cached_property
     def renderer(self) -> "Renderer":

@@ -53,6 +53,12 @@ def save_model(model: Model, path: str | os.PathLike) -> str:
     if model.training_poses is not None:
         arrays["training_poses"] = model.training_poses.astype("<f8")
         arrays["training_frames"] = model.training_frames.astype("<i4")
+    if model.segments:
+        from facecast.codec.segments import segment_arrays, segment_meta
+        arrays.update(segment_arrays(model.segments))
+        meta["segment_list"] = segment_meta(model.segments)
+    else:
+        meta.pop("segment_list", None)
     return write_model_file(path, meta, arrays)
 
 
@@ -102,6 +108,7 @@ def load_model(path: str | os.PathLike) -> Model:
                "training_frames (n, 2) <i4 must come together")
         _check(bool(np.all((refs[:, 0] >= 0) & (refs[:, 0] < len(meta.get("clips", []))))), path,
                "training_frames names a clip not in meta 'clips'")
+    segments = _load_segments(meta, a, p, path)
     ref_pts = a["reference_points"]
     # The reference texture is ceil(max) + 2 wide and high (warp.make_reference_frame).
     _check(bool(np.all(pixels.max(axis=0) < np.ceil(ref_pts.max(axis=0)) + 2)), path,
@@ -125,7 +132,85 @@ def load_model(path: str | os.PathLike) -> Model:
         model_id=model_id,
         training_poses=None if poses is None else np.array(poses),
         training_frames=None if refs is None else np.array(refs),
+        segments=segments,
     )
+
+
+def _load_segments(meta: dict, a: dict, p: int, path) -> tuple:
+    """The segment models of a model file (spec/model.md, "Segments"), checked."""
+    from facecast.codec.segments import SEGMENT_ARRAYS, Segment
+
+    entries = meta.get("segment_list")
+    stray = sorted(n for n in a if n.startswith("segment"))
+    if entries is None:
+        _check(not stray, path, f"arrays {stray[:3]} without meta 'segment_list'")
+        return ()
+    _check(isinstance(entries, list) and len(entries) <= 99, path,
+           "meta 'segment_list' must be a list of at most 99 segments")
+    expected = {f"segment{i:02d}_{f}" for i in range(len(entries)) for f in SEGMENT_ARRAYS}
+    _check(set(stray) == expected, path, "segment arrays do not match meta 'segment_list' "
+           f"(extra {sorted(set(stray) - expected)[:3]}, missing {sorted(expected - set(stray))[:3]})")
+    out = []
+    for i, e in enumerate(entries):
+        key = f"segment{i:02d}_"
+        where = f"segment {i}"
+        for field, (dtype, ndim) in SEGMENT_ARRAYS.items():
+            arr = a[key + field]
+            _check(arr.dtype == np.dtype(dtype) and arr.ndim == ndim, path,
+                   f"{key + field} must be {dtype} with {ndim} dimensions")
+        _check(isinstance(e, dict) and isinstance(e.get("name"), str) and e["name"], path,
+               f"{where}: entry needs a 'name'")
+        where = f"segment {e['name']!r}"
+        try:
+            outline = tuple(int(v) for v in e["outline"])
+            gap_pairs = tuple((int(x), int(y)) for x, y in e["gap_pairs"])
+            wa, wb = (int(v) for v in e["width_pair"])
+            threshold, feather = float(e["threshold"]), float(e["feather"])
+            predict = e["predict"]
+            if not isinstance(predict, bool):
+                raise TypeError
+            magnification, n_open = float(e["magnification"]), int(e["n_open"])
+        except (KeyError, TypeError, ValueError):
+            raise ModelFileError(f"{path}: not a consistent facecast model: {where}: entry needs "
+                                 "outline, gap_pairs, width_pair, threshold, feather, predict (bool), "
+                                 "magnification and n_open") from None
+        mesh, pts, tri = a[key + "mesh"], a[key + "points"], a[key + "triangles"]
+        pixels, owner, alpha = a[key + "pixels"], a[key + "pixel_triangles"], a[key + "alpha"]
+        mean, modes, var = a[key + "mean"], a[key + "modes"], a[key + "variances"]
+        m = len(mesh)
+        _check(mesh.shape == (m, p) and m >= 3 and pts.shape == (m, 2), path,
+               f"{where}: mesh must be (m, {p}) and points (m, 2)")
+        _check(bool(np.all(np.abs(mesh.sum(axis=1) - 1.0) < 1e-6)), path,
+               f"{where}: mesh rows must each sum to 1")
+        _check(all(0 <= v < m for v in outline) and len(outline) >= 3, path,
+               f"{where}: outline names a mesh point that does not exist")
+        _check(all(0 <= v < p for pair in gap_pairs + ((wa, wb),) for v in pair) and gap_pairs,
+               path, f"{where}: gap_pairs / width_pair name a landmark that does not exist")
+        _check(tri.ndim == 2 and tri.shape[1] == 3 and len(tri) > 0
+               and bool(np.all((tri >= 0) & (tri < m))), path, f"{where}: triangles out of range")
+        n = len(pixels)
+        _check(pixels.shape == (n, 2) and n > 0 and bool(np.all(pixels >= 0)), path,
+               f"{where}: pixels must be (N, 2), >= 0")
+        _check(owner.shape == (n,) and bool(np.all((owner >= 0) & (owner < len(tri)))), path,
+               f"{where}: pixel_triangles must give each pixel a triangle")
+        _check(alpha.shape == (n,) and bool(np.all((alpha >= 0) & (alpha <= 1))), path,
+               f"{where}: alpha must be (N,) in [0, 1]")
+        _check(mean.shape == (3 * n,) and modes.ndim == 2 and modes.shape[0] == 3 * n
+               and var.shape == (modes.shape[1],), path,
+               f"{where}: mean (3N,), modes (3N, k) and variances (k,) disagree")
+        _check(feather > 0 and magnification > 0 and np.isfinite(threshold), path,
+               f"{where}: feather and magnification must be > 0, threshold finite")
+        _check(bool(np.all(pixels.max(axis=0) < np.ceil(pts.max(axis=0)) + 2)), path,
+               f"{where}: pixels lie outside the segment's mesh")
+        try:
+            ref = make_reference_frame(pts, tri, pixels, owner)
+        except ValueError as exc:
+            raise ModelFileError(f"{path}: {where}: reference frame: {exc}") from None
+        out.append(Segment(name=e["name"], mesh=np.array(mesh), outline=outline, gap_pairs=gap_pairs,
+                           width_pair=(wa, wb), threshold=threshold, feather=feather, predict=predict,
+                           magnification=magnification, n_open=n_open, reference=ref,
+                           alpha=alpha, mean=mean, modes=modes, variances=np.array(var)))
+    return tuple(out)
 
 
 def model_info(model: Model) -> dict:
@@ -144,6 +229,7 @@ def model_info(model: Model) -> dict:
         "combined_explained": meta.get("combined_explained"),
         "reference": meta.get("reference"),
         "segments": meta.get("segments", "whole"),
+        "segment_modes": {s.name: s.n_modes for s in model.segments},
         "shape_weight": model.shape_weight,
         "clips": len(meta.get("clips", [])),
         "frames_skipped": meta.get("frames_skipped"),

@@ -30,6 +30,16 @@ def _positive(text: str) -> int:
     return value
 
 
+def _key_value(text: str) -> tuple[str, float]:
+    key, sep, value = text.partition("=")
+    try:
+        if not sep or not key:
+            raise ValueError
+        return key, float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected KEY=NUMBER, got {text!r}") from None
+
+
 def _emit(result: dict, as_json: bool) -> None:
     """Print ``result`` as one JSON object, or as aligned ``key: value`` lines."""
     if as_json:
@@ -54,11 +64,14 @@ def cmd_build(args) -> int:
     model, report = build_model(corpus, variance=args.variance, count=args.count,
                                 reference=args.reference, reference_params=params,
                                 sub_variance=args.sub_variance, pca_method=args.pca,
-                                progress=not args.quiet, frames=frames)
+                                progress=not args.quiet, frames=frames,
+                                segments=args.segments, segment_params=dict(args.segment_param or []))
     model_id = save_model(model, args.output)
+    segments = "".join(f", {s.name} {s.n_modes} modes ({s.n_open} open frames)"
+                       for s in model.segments)
     print(f"{args.output}: model {model_id}, {report.summary()}, t_shape {model.t_shape}, "
           f"t_appearance {model.t_appearance}, t_combined {model.t_combined}, "
-          f"{model.reference.n_pixels} pixels", file=sys.stderr)
+          f"{model.reference.n_pixels} pixels{segments}", file=sys.stderr)
     return 0
 
 
@@ -133,6 +146,10 @@ def make_parser() -> argparse.ArgumentParser:
                         "(the format of labelled-50.txt)")
     p.add_argument("--pca", default="auto", choices=["auto", "gram", "randomized"],
                    help="appearance PCA method (default auto)")
+    p.add_argument("--segments", default="whole",
+                   help="segment-model plugin: whole (none) | mam (mouth and eyes) | ...")
+    p.add_argument("--segment-param", type=_key_value, action="append", default=None,
+                   metavar="KEY=VALUE", help="a parameter of the segment model (repeatable)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_build)
 
@@ -153,6 +170,8 @@ def make_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=cmd_eval_reconstruct)
     from facecast.codec_cli import add_commands, add_eval_codec  # the codec's commands (issue 4)
     add_eval_codec(esub)
+    from facecast.segments_eval import add_eval as add_eval_segments   # issue 6
+    add_eval_segments(esub)
     # Each area adds its own commands from its own module (tracking, network, speech,
     # perceptual test), so that the CLI is not one long file.
     from facecast import net_cli, perceptual_cli, speech_cli, track_cli

@@ -1,0 +1,224 @@
+"""Segment-model plugins: extra appearance models for parts of the face (design paper 5.2.1).
+
+A multi-segment appearance model (MAM) codes a frame as ``d = {c, b_a^i}``: the
+whole-face combined weights ``c`` plus, for each segment that is *open* in that
+frame, the weights ``b_a^i`` of the segment's own appearance model. A segment
+plugin only *declares* its segments; ``codec/segments.py`` builds, projects and
+renders them from the declaration, and the model file stores everything the
+declaration decided (the mesh, the openness rule, the blend), so a decoder never
+needs the plugin's code: a model file is data, never executable.
+
+====================  ===================================================
+name                  segments
+====================  ===================================================
+``whole`` (default)   none: the conventional single appearance model
+``mam``               the mouth (outer-lip outline 48-59, open when the
+                      inner lips 60-67 part; ``lips=0``: its inside only)
+                      and each eye (36-41, 42-47), the paper's MAM
+====================  ===================================================
+
+A segment (``SegmentSpec``) is:
+
+* a **mesh**: points that are fixed linear combinations of the landmarks
+  (``mesh`` (m, p): a row per mesh point). Most are landmarks themselves; a few
+  are "virtual", e.g. a ring around an eye scaled out from its centre, so the
+  segment's shape-normalised patch reaches past its outline and can be feathered;
+* an **outline**: the mesh points (indices into the mesh rows) whose polygon is
+  the segment; its pixels are the outline grown by ``feather`` pixels;
+* an **openness rule**: open when the mean distance of the ``gap_pairs`` of
+  landmarks over the distance of the ``width_pair`` exceeds ``threshold``
+  (``threshold < 0``: always open);
+* its **appearance model**: shape-normalised to the mean of its mesh over the
+  open training frames, scaled like the model's reference shape there (so a
+  canonical reference magnifies the segments too) times ``scale``; a PCA of
+  those frames keeps ``variance`` of the variance, at most ``max_modes`` modes;
+* its **blend**: alpha ramps from 0 at the patch's edge to 1 at ``feather``
+  pixels inside (a distance transform), so the segment lies over the whole-face
+  render with no seam.
+
+A third-party plugin is an object with ``name``, ``defaults`` (a dict of float
+parameters) and ``segments(n_landmarks, **params) -> list[SegmentSpec]``,
+registered under the entry-point group ``facecast.segment_models``; see
+``examples/facecast-teeth-segment``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from facecast.errors import PluginError
+from facecast.plugins.registry import Registry
+
+# iBUG 68-point indices.
+INNER_LIP = tuple(range(60, 68))
+OUTER_LIP = tuple(range(48, 60))
+RIGHT_EYE = tuple(range(36, 42))
+LEFT_EYE = tuple(range(42, 48))
+
+
+@dataclass(frozen=True)
+class SegmentSpec:
+    """One segment as a plugin declares it (see the module docstring)."""
+
+    name: str
+    mesh: np.ndarray                        # (m, p): mesh point j = mesh[j] @ landmarks
+    outline: tuple[int, ...]                # mesh rows whose polygon is the segment
+    gap_pairs: tuple[tuple[int, int], ...]  # landmark pairs measuring the opening
+    width_pair: tuple[int, int]             # landmark pair that normalises it
+    threshold: float                        # open when mean gap / width > threshold
+    feather: float = 3.0                    # blend ramp, reference pixels
+    variance: float = 0.95                  # fraction kept by the segment's PCA
+    max_modes: int = 40
+    scale: float = 1.0                      # extra magnification of the segment's reference
+    # True: the modes code the residual on the whole-face render (zero weights give the
+    # whole-face model's pixels); False: the paper's replacement (zero weights give the
+    # segment's mean appearance).
+    predict: bool = True
+
+
+class SegmentModel(Protocol):
+    """What a segment-model plugin provides."""
+
+    name: str
+    defaults: Mapping[str, float]
+
+    def segments(self, n_landmarks: int, **params: float) -> list[SegmentSpec]:
+        """The segments of a model with ``n_landmarks`` landmarks (empty: none)."""
+        ...
+
+
+def check_params(plugin: SegmentModel, params: Mapping[str, float] | None) -> dict[str, float]:
+    """Merge ``params`` over the plugin's defaults; unknown keys name the plugin."""
+    merged = dict(plugin.defaults)
+    for key, value in (params or {}).items():
+        if key not in merged:
+            raise PluginError(f"segment model {plugin.name!r}: unknown parameter {key!r}; "
+                              f"known: {', '.join(sorted(merged)) or 'none'}")
+        merged[key] = float(value)
+    return merged
+
+
+# ---------------------------------------------------------------- mesh helpers for plugins
+
+
+def landmark_rows(indices: Sequence[int], n_landmarks: int) -> np.ndarray:
+    """Mesh rows that are the landmarks themselves, (len(indices), p)."""
+    rows = np.zeros((len(indices), n_landmarks))
+    rows[np.arange(len(indices)), list(indices)] = 1.0
+    return rows
+
+
+def scaled_ring(indices: Sequence[int], factor: float, n_landmarks: int) -> np.ndarray:
+    """Virtual mesh rows: the landmarks ``indices`` scaled by ``factor`` about their centroid.
+
+    Linear in the landmarks (centroid + factor * (x - centroid)), so the ring follows
+    the segment in every frame and every pose.
+    """
+    idx = list(indices)
+    centroid = np.zeros(n_landmarks)
+    centroid[idx] = 1.0 / len(idx)
+    return factor * landmark_rows(idx, n_landmarks) + (1.0 - factor) * centroid[None, :]
+
+
+def need_landmarks(plugin: str, n_landmarks: int, needed: int = 68) -> None:
+    if n_landmarks < needed:
+        raise PluginError(f"segment model {plugin!r}: needs the {needed} iBUG landmarks, "
+                          f"the model has {n_landmarks}")
+
+
+# ---------------------------------------------------------------- the built-ins
+
+
+@dataclass(frozen=True)
+class WholeFace:
+    """The conventional model: one appearance model for the whole face, no segments."""
+
+    name: str = "whole"
+    defaults: Mapping[str, float] = field(default_factory=dict)
+
+    def segments(self, n_landmarks: int, **params: float) -> list[SegmentSpec]:
+        return []
+
+
+def mouth_segment(n_landmarks: int, threshold: float, feather: float, variance: float,
+                  max_modes: int, scale: float = 1.0, name: str = "mouth",
+                  lips: bool = False) -> SegmentSpec:
+    """The inside of the mouth: inner-lip polygon; mesh over both lips and a ring just outside.
+
+    The outer lip is only ~3.5 px above the inner one at the top centre (GRID), so
+    a ring 1.25 times the outer lip about its centre gives the blend room. With
+    ``lips``, the outline is the outer lip: the segment takes in the lips too.
+    """
+    mesh = np.concatenate([landmark_rows(INNER_LIP, n_landmarks),
+                           landmark_rows(OUTER_LIP, n_landmarks),
+                           scaled_ring(OUTER_LIP, 1.25, n_landmarks)])
+    outline = range(len(INNER_LIP), len(INNER_LIP) + len(OUTER_LIP)) if lips else range(len(INNER_LIP))
+    return SegmentSpec(name=name, mesh=mesh, outline=tuple(outline),
+                       gap_pairs=((61, 67), (62, 66), (63, 65)), width_pair=(60, 64),
+                       threshold=threshold, feather=feather, variance=variance,
+                       max_modes=int(max_modes), scale=scale)
+
+
+def eye_segment(name: str, points: tuple[int, ...], n_landmarks: int, threshold: float,
+                feather: float, variance: float, max_modes: int, scale: float = 1.0) -> SegmentSpec:
+    """One eye: its six points, with a ring twice their size about their centre."""
+    a, b, c, d, e, f = points          # corner, upper, upper, corner, lower, lower
+    mesh = np.concatenate([landmark_rows(points, n_landmarks),
+                           scaled_ring(points, 2.0, n_landmarks)])
+    return SegmentSpec(name=name, mesh=mesh, outline=tuple(range(6)),
+                       gap_pairs=((b, f), (c, e)), width_pair=(a, d),
+                       threshold=threshold, feather=feather, variance=variance,
+                       max_modes=int(max_modes), scale=scale)
+
+
+@dataclass(frozen=True)
+class MultiSegment:
+    """The paper's MAM: the mouth and each eye.
+
+    The mouth segment's outline is the outer lip by default (``lips`` 1): on
+    validation clips (a 20-clip model, clips 21-26) the whole open mouth gained more
+    than its inside alone (2 kbit/s, stand-in: mouth +1.17 against +1.00 dB, face
+    +0.29 against +0.26; real codec: +0.84 against +0.74), the lips of an open mouth
+    being as detailed as the teeth. ``lips`` 0 keeps the inner-lip polygon.
+
+    Openness: the mouth is open when the mean inner-lip gap (61-67, 62-66, 63-65)
+    is more than ``mouth_open`` of the inner mouth's width (60-64); on GRID s1 the
+    ratio's median is 0.087 and 0.12 leaves about 40 % of frames open. An eye is
+    open when its mean lid gap is more than ``eye_open`` of its width (36-39):
+    the ratio's median is 0.30, and blinks fall below 0.15. ``lips`` 1 makes the
+    mouth segment the whole mouth (outer-lip outline) rather than its inside.
+    """
+
+    name: str = "mam"
+    defaults: Mapping[str, float] = field(default_factory=lambda: {
+        "mouth_open": 0.12, "eye_open": 0.18, "feather": 3.0, "variance": 0.95,
+        "mouth_modes": 30.0, "eye_modes": 12.0, "scale": 1.0, "lips": 1.0})
+
+    def segments(self, n_landmarks: int, mouth_open: float = 0.12, eye_open: float = 0.18,
+                 feather: float = 3.0, variance: float = 0.95, mouth_modes: float = 30.0,
+                 eye_modes: float = 12.0, scale: float = 1.0, lips: float = 1.0) -> list[SegmentSpec]:
+        need_landmarks(self.name, n_landmarks)
+        if not 0.0 < variance <= 1.0:
+            raise PluginError(f"segment model 'mam': variance must be in (0, 1], got {variance}")
+        if not 1.0 <= feather <= 10.0:
+            raise PluginError(f"segment model 'mam': feather must be 1-10 pixels, got {feather}")
+        if mouth_modes < 1 or eye_modes < 1:
+            raise PluginError("segment model 'mam': mouth_modes and eye_modes must be at least 1")
+        return [
+            mouth_segment(n_landmarks, mouth_open, feather, variance, int(mouth_modes), scale,
+                          lips=bool(lips)),
+            eye_segment("right_eye", RIGHT_EYE, n_landmarks, eye_open, feather, variance,
+                        int(eye_modes), scale),
+            eye_segment("left_eye", LEFT_EYE, n_landmarks, eye_open, feather, variance,
+                        int(eye_modes), scale),
+        ]
+
+
+segment_models: Registry[SegmentModel] = Registry(
+    "segment model", SegmentModel, "facecast.segment_models")
+segment_models.register(WholeFace())
+segment_models.register(MultiSegment())

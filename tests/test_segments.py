@@ -1,0 +1,347 @@
+"""Segment models (issue 6): the plugin contract, building, the model file, projection, rendering."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from facecast.codec.build import build_model
+from facecast.codec.model import project, render
+from facecast.codec.modelfile import read_model_file, write_model_file
+from facecast.codec.modelio import load_model, save_model
+from facecast.codec.procrustes import apply_pose
+from facecast.codec.segments import (is_open, openness, relative_sensitivities, render_with_segments,
+                                     resolve_specs, segment_variances, segment_weights)
+from facecast.corpus import iter_labelled_frames
+from facecast.errors import ModelError, ModelFileError, PluginError
+from facecast.evaluate import hull_mask
+from facecast.plugins.registry import Registry
+from facecast.plugins.segments import (SegmentModel, SegmentSpec, landmark_rows, scaled_ring,
+                                       segment_models)
+from facecast.segments_eval import Sharpness, _gradient, standin_plan, standin_quantise
+from facecast.synthetic import talker_shape
+
+# The synthetic talker opens its mouth less often than GRID's: a threshold it crosses.
+SYN_PARAMS = {"mouth_open": 0.05}
+
+
+@pytest.fixture(scope="module")
+def mam(train_corpus):
+    return build_model(train_corpus, variance=0.95, segments="mam", segment_params=SYN_PARAMS,
+                       progress=False)[0]
+
+
+@pytest.fixture(scope="module")
+def mam_file(mam, tmp_path_factory):
+    path = tmp_path_factory.mktemp("mam") / "mam.fcm"
+    save_model(mam, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def held_frames(held_out_corpus):
+    return list(iter_labelled_frames(held_out_corpus, progress=False))
+
+
+# --- the contract every registered segment plugin must pass ------------------------------
+
+@pytest.mark.parametrize("name", segment_models.names())
+def test_every_segment_plugin_keeps_the_contract(name, train_corpus, synthetic_corpus):
+    plugin = segment_models.get(name)
+    assert isinstance(plugin.name, str) and plugin.name == name
+    assert all(isinstance(v, float) for v in plugin.defaults.values())
+    specs, params = resolve_specs(name, None, 68)
+    assert params == dict(plugin.defaults)
+    assert len({s.name for s in specs}) == len(specs)
+    base = talker_shape(0.8, 1.0)
+    pose = np.array([1.3, 0.4, 20.0, -7.0])
+    for s in specs:
+        assert isinstance(s, SegmentSpec)
+        assert np.allclose(np.asarray(s.mesh).sum(axis=1), 1.0)
+        # the openness rule is similarity-invariant
+        assert openness(s, base) == pytest.approx(openness(s, apply_pose(pose, base)), rel=1e-9)
+    with pytest.raises(PluginError, match=f"segment model {name!r}: unknown parameter 'nope'"):
+        resolve_specs(name, {"nope": 1.0}, 68)
+    if not specs:
+        return
+    # it builds (thresholds lowered so the synthetic talker opens every segment),
+    # survives the model file, and its segments render over the whole face
+    params = {k: (-1.0 if "open" in k else v) for k, v in plugin.defaults.items()}
+    model = build_model(train_corpus, variance=0.9, segments=name, segment_params=params,
+                        progress=False)[0]
+    assert [s.name for s in model.segments] == [s.name for s in specs]
+    for seg in model.segments:
+        assert seg.n_open > 0 and seg.n_modes >= 1
+    _, _, image, lm = next(iter(iter_labelled_frames(synthetic_corpus, progress=False)))
+    pose, c = project(model, image, lm)
+    w = segment_weights(model, image, lm, pose, c, [True] * len(model.segments))
+    out = render_with_segments(model, pose, c, w, image)
+    assert out.shape == image.shape and out.dtype == np.uint8
+
+
+def test_registry_refuses_a_segment_plugin_without_segments():
+    class Bad:
+        name = "bad"
+        defaults = {}
+
+    reg = Registry("segment model", SegmentModel, "facecast.tests.segment_models")
+    with pytest.raises(PluginError, match="'bad'.*segments.*SegmentModel"):
+        reg.register(Bad(), source="package bad")
+
+
+@dataclass(frozen=True)
+class Unrooted:
+    """A malformed third-party plugin: its mesh rows do not sum to one."""
+
+    name: str = "unrooted"
+    defaults: dict = field(default_factory=dict)
+
+    def segments(self, n_landmarks):
+        mesh = 2.0 * landmark_rows(range(60, 68), n_landmarks)
+        return [SegmentSpec("x", mesh, tuple(range(8)), ((61, 67),), (60, 64), 0.1)]
+
+
+def test_a_malformed_segment_is_refused_naming_the_plugin_and_segment(monkeypatch, train_corpus):
+    monkeypatch.setitem(segment_models._plugins, "unrooted", Unrooted())
+    with pytest.raises(ModelError, match="'unrooted', segment 'x'.*sum to 1"):
+        build_model(train_corpus, segments="unrooted", progress=False)
+
+
+def test_unknown_segment_model_lists_the_known_ones(train_corpus):
+    with pytest.raises(PluginError, match="unknown segment model 'nosuch'.*mam.*whole"):
+        build_model(train_corpus, segments="nosuch", progress=False)
+
+
+def test_scaled_ring_is_an_affine_combination_that_follows_the_pose():
+    shape = talker_shape(0.5, 0.7)
+    ring = scaled_ring(range(36, 42), 2.0, 68)
+    pose = np.array([0.8, -0.3, 5.0, 9.0])
+    assert np.allclose(ring.sum(axis=1), 1.0)
+    assert np.allclose(ring @ apply_pose(pose, shape), apply_pose(pose, ring @ shape))
+    centre = shape[36:42].mean(axis=0)
+    assert np.allclose(ring @ shape - centre, 2.0 * (shape[36:42] - centre))
+
+
+# --- openness ------------------------------------------------------------------------------
+
+def test_openness_follows_the_mouth_and_the_eyes(mam):
+    shut = talker_shape(0.0, 0.0)
+    wide = talker_shape(1.0, 1.0)
+    names = [s.name for s in mam.segments]
+    assert names == ["mouth", "right_eye", "left_eye"]
+    assert is_open(mam, shut) == [False, False, False]
+    assert is_open(mam, wide) == [True, True, True]
+    assert is_open(mam, talker_shape(1.0, 0.0)) == [True, False, False]
+
+
+def test_sub_models_are_trained_on_open_frames_only(mam, train_corpus):
+    from facecast.codec.build import collect_shapes
+
+    shapes = collect_shapes(train_corpus, progress=False).shapes
+    for k, seg in enumerate(mam.segments):
+        expected = sum(openness(seg, s) > seg.threshold for s in shapes)
+        assert seg.n_open == expected
+
+
+# --- the model file ------------------------------------------------------------------------
+
+def test_mam_model_round_trips_through_the_file(mam, mam_file):
+    loaded = load_model(mam_file)
+    assert len(loaded.segments) == len(mam.segments)
+    for a, b in zip(mam.segments, loaded.segments):
+        assert a.name == b.name and a.outline == b.outline and a.gap_pairs == b.gap_pairs
+        assert a.threshold == b.threshold and a.predict == b.predict
+        for f in ("mesh", "alpha", "mean", "modes", "variances"):
+            assert np.array_equal(getattr(a, f), getattr(b, f)), f
+        assert np.array_equal(a.reference.pixels, b.reference.pixels)
+        assert np.array_equal(a.reference.points, b.reference.points)
+    # same content, same id: saving what was loaded reproduces the file
+    again = mam_file.parent / "again.fcm"
+    assert save_model(loaded, again) == loaded.model_id
+    assert again.read_bytes() == mam_file.read_bytes()
+
+
+def test_a_whole_model_file_holds_no_segment_fields(model, tmp_path):
+    path = tmp_path / "whole.fcm"
+    save_model(model, path)
+    meta, arrays, _ = read_model_file(path)
+    assert meta["segments"] == "whole" and "segment_list" not in meta and "segment_params" not in meta
+    assert not any(n.startswith("segment") for n in arrays)
+    assert load_model(path).segments == ()
+
+
+def _rewrite(src, dst, edit):
+    meta, arrays, _ = read_model_file(src)
+    meta, arrays = dict(meta), {k: np.array(v) for k, v in arrays.items()}
+    edit(meta, arrays)
+    write_model_file(dst, meta, arrays)
+    return dst
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda m, a: m.pop("segment_list"), "without meta 'segment_list'"),
+    (lambda m, a: a.pop("segment01_alpha"), "segment arrays do not match"),
+    (lambda m, a: a.__setitem__("segment00_alpha", a["segment00_alpha"] * 3), "alpha must be"),
+    (lambda m, a: a.__setitem__("segment00_modes", a["segment00_modes"][:-3]), "disagree"),
+    (lambda m, a: a.__setitem__("segment00_triangles", a["segment00_triangles"] + 1000),
+     "triangles out of range"),
+    (lambda m, a: a.__setitem__("segment00_mesh", a["segment00_mesh"] * 2), "sum to 1"),
+    (lambda m, a: m["segment_list"][0].pop("threshold"), "entry needs"),
+    (lambda m, a: m["segment_list"][1].__setitem__("width_pair", [0, 900]), "name a landmark"),
+    (lambda m, a: a.__setitem__("segment02_points", a["segment02_points"][:, ::-1].copy()),
+     "folded|outside"),
+], ids=["no-list", "missing-array", "alpha", "modes-shape", "triangles", "mesh", "entry",
+        "pair", "folded"])
+def test_a_corrupt_segment_is_refused_naming_the_file(mam_file, tmp_path, edit, message):
+    bad = _rewrite(mam_file, tmp_path / "bad.fcm", edit)
+    with pytest.raises(ModelFileError, match=message) as info:
+        load_model(bad)
+    assert str(bad) in str(info.value)
+
+
+# --- projection and rendering --------------------------------------------------------------
+
+def test_no_segment_weights_is_the_plain_render(mam, held_frames):
+    _, _, image, lm = held_frames[5]
+    pose, c = project(mam, image, lm)
+    plain = render(mam, pose, c, image)
+    assert np.array_equal(render_with_segments(mam, pose, c, None, image), plain)
+    assert np.array_equal(render_with_segments(mam, pose, c, [None] * 3, image), plain)
+
+
+def test_segment_weights_are_none_exactly_where_closed(mam, held_frames):
+    for _, _, image, lm in held_frames[::7]:
+        w = segment_weights(mam, image, lm)
+        assert [x is not None for x in w] == is_open(mam, lm)
+        for x, seg in zip(w, mam.segments):
+            if x is not None:
+                assert x.shape == (seg.n_modes,) and np.all(np.isfinite(x))
+
+
+def test_segments_rebuild_the_open_mouth_better_on_held_out_frames(mam, held_frames):
+    """The point of a MAM: inside the open mouth, d = {c, b_a} beats c alone."""
+    whole_sse = mam_sse = 0.0
+    n = 0
+    for _, _, image, lm in held_frames:
+        flags = is_open(mam, lm)
+        if not flags[0]:
+            continue
+        pose, c = project(mam, image, lm)
+        w = segment_weights(mam, image, lm, pose, c, flags)
+        mask = hull_mask(lm[60:68], image.shape[:2], 2)
+        whole = render(mam, pose, c, image).astype(float)
+        rebuilt = render_with_segments(mam, pose, c, w, image).astype(float)
+        whole_sse += ((whole - image)[mask] ** 2).sum()
+        mam_sse += ((rebuilt - image)[mask] ** 2).sum()
+        n += 1
+    assert n >= 5
+    assert mam_sse < 0.8 * whole_sse
+
+
+def test_the_blend_changes_nothing_outside_the_segment_mesh(mam, held_frames):
+    _, _, image, lm = next(f for f in held_frames if is_open(mam, f[3])[0])
+    pose, c = project(mam, image, lm)
+    w = segment_weights(mam, image, lm, pose, c, [True, False, False])
+    w[0] = w[0] + 50.0                       # a loud change, to see where it lands
+    plain = render(mam, pose, c, image)
+    out = render_with_segments(mam, pose, c, w, image)
+    lm_c = mam.renderer.landmarks(pose, c)
+    inside = hull_mask(mam.segments[0].mesh @ lm_c, image.shape[:2], 3)
+    changed = np.any(out != plain, axis=2)
+    assert changed.any() and not (changed & ~inside).any()
+
+
+def test_segment_weights_refuse_bad_input(mam, held_frames):
+    _, _, image, lm = held_frames[0]
+    pose, c = project(mam, image, lm)
+    with pytest.raises(ModelError, match="3 segments"):
+        render_with_segments(mam, pose, c, [None], image)
+    with pytest.raises(ModelError, match="'mouth'.*modes"):
+        render_with_segments(mam, pose, c, [np.zeros(999), None, None], image)
+    with pytest.raises(ModelError, match="NaN"):
+        render_with_segments(mam, pose, c, [np.full(2, np.nan), None, None], image)
+
+
+def test_variances_and_sensitivities_for_the_rate_control(mam):
+    variances = segment_variances(mam)
+    rel = relative_sensitivities(mam)
+    assert [len(v) for v in variances] == [s.n_modes for s in mam.segments]
+    assert all(np.all(np.diff(v) <= 0) and np.all(v > 0) for v in variances)
+    from facecast.codec.segments import C_SMOOTHING
+
+    # per mode: the alpha-weighted share of a unit-norm mode, at most 1, over C_SMOOTHING
+    assert [len(r) for r in rel] == [s.n_modes for s in mam.segments]
+    assert all(np.all((r > 0) & (r <= 1.0 / C_SMOOTHING + 1e-9)) for r in rel)
+    assert [len(v) for v in mam.segment_variances] == [s.n_modes for s in mam.segments]
+
+
+# --- the measurement's stand-in quantiser and sharpness ------------------------------------
+
+def test_standin_water_filling_spends_the_budget_and_more_bits_keep_more():
+    c_var = np.array([400.0, 100, 25, 4, 1])
+    seg_var = [np.array([50.0, 10, 2])]
+    plans = [standin_plan(c_var, seg_var, [0.5], [0.4], bits) for bits in (2.0, 6.0, 12.0)]
+    for plan, bits in zip(plans, (2.0, 6.0, 12.0)):
+        assert plan.bits_per_frame == pytest.approx(bits, rel=1e-6)
+    kept = [int((p.c_steps > 0).sum() + (p.segment_steps[0] > 0).sum()) for p in plans]
+    assert kept == sorted(kept) and kept[0] < kept[-1]
+    alone = standin_plan(c_var, seg_var, [0.5], [0.4], 6.0, use_segments=False)
+    assert not np.any(alone.segment_steps[0] > 0)
+    cq, wq = standin_quantise(plans[1], np.array([30.0, -12, 3, 1, 0.5]), [np.array([5.0, 1, 0])])
+    step = plans[1].c_steps[0]
+    assert abs(cq[0] - 30.0) <= step / 2 + 1e-12 and cq[-1] == 0.0
+
+
+def test_sharpness_ratio_is_one_for_the_original_and_below_for_a_blur(held_frames):
+    import cv2
+
+    _, _, image, _ = held_frames[0]
+    s = Sharpness(rebuilt={"same": 0.0, "blur": 0.0})
+    g = _gradient(image)
+    s.original = float(g.sum())
+    s.rebuilt["same"] = float(_gradient(image.copy()).sum())
+    s.rebuilt["blur"] = float(_gradient(cv2.GaussianBlur(image, (7, 7), 2.0)).sum())
+    assert s.ratio("same") == pytest.approx(1.0)
+    assert s.ratio("blur") < 0.8
+
+
+# --- the command line --------------------------------------------------------------------
+
+def _run(argv, capsys):
+    from facecast.cli import main
+
+    try:
+        code = main([str(a) for a in argv])
+    except SystemExit as exc:
+        code = exc.code
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_cli_builds_a_mam_model_and_refuses_bad_segment_arguments(synthetic_root, tmp_path, capsys):
+    path = tmp_path / "m.fcm"
+    code, _, err = _run(["build", synthetic_root, "-o", path, "--clips", 2, "--segments", "mam",
+                         "--segment-param", "mouth_open=0.05", "--segment-param", "eye_modes=3", "-q"],
+                        capsys)
+    assert code == 0, err
+    assert "mouth" in err and "right_eye 3 modes" in err
+    loaded = load_model(path)
+    assert loaded.meta["segments"] == "mam" and loaded.meta["segment_params"]["eye_modes"] == 3.0
+    code, _, err = _run(["build", synthetic_root, "-o", tmp_path / "x.fcm", "--segments", "mam",
+                         "--segment-param", "mouth_open", "-q"], capsys)
+    assert code == 2 and "--segment-param" in err and "KEY=NUMBER" in err
+    code, _, err = _run(["build", synthetic_root, "-o", tmp_path / "x.fcm", "--segments", "mam",
+                         "--segment-param", "mouth_open=0.99", "-q"], capsys)
+    assert code == 2 and "facecast: error: segment 'mouth': open in only" in err
+    assert not (tmp_path / "x.fcm").exists()
+
+
+def test_cli_eval_segments_refuses_a_model_without_segments(model, synthetic_root, tmp_path, capsys):
+    path = tmp_path / "whole.fcm"
+    save_model(model, path)
+    code, _, err = _run(["eval", "segments", path, synthetic_root, "-q"], capsys)
+    assert code == 2 and "facecast: error: eval segments: the model has no segments" in err
+    code, _, err = _run(["eval", "segments", path, synthetic_root, "--kbps", "-1", "-q"], capsys)
+    assert code == 2 and "--kbps" in err

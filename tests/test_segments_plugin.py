@@ -1,0 +1,99 @@
+"""The example third-party segment plugin, end to end through its entry point and the stock CLI.
+
+examples/facecast-teeth-segment is installed (no dependencies, no build isolation,
+so no network) into a temporary folder that only the subprocesses see through
+PYTHONPATH: entry points are found from its dist-info there, and the environment
+the tests run in is left as it was.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "facecast-teeth-segment"
+
+
+def _pip_available() -> bool:
+    try:
+        return subprocess.run([sys.executable, "-m", "pip", "--version"], capture_output=True,
+                              timeout=60).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+@pytest.fixture(scope="module")
+def plugin_path(tmp_path_factory) -> Path:
+    if not _pip_available():
+        pytest.skip("pip is not available in this environment: cannot install the example plugin")
+    target = tmp_path_factory.mktemp("plugin-site")
+    work = tmp_path_factory.mktemp("plugin-src") / "facecast-teeth-segment"
+    # A copy, so the build leaves no build/ or egg-info in the repository.
+    shutil.copytree(EXAMPLE, work, ignore=shutil.ignore_patterns("build", "*.egg-info"))
+    base = [sys.executable, "-m", "pip", "install", "--no-deps", "--disable-pip-version-check", "-q",
+            "--target", str(target), str(work)]
+    # Offline first, with the build backend already installed; else let pip fetch
+    # setuptools and wheel into an isolated build environment (a fresh venv has neither).
+    done = subprocess.run(base + ["--no-build-isolation", "--no-index"], capture_output=True,
+                          text=True, timeout=300)
+    if done.returncode != 0:
+        done = subprocess.run(base, capture_output=True, text=True, timeout=600)
+    if done.returncode != 0 and ("setuptools" in done.stderr or "bdist_wheel" in done.stderr) and \
+            ("Could not find a version" in done.stderr or "No matching distribution" in done.stderr):
+        pytest.skip("cannot get a build backend (setuptools, wheel) to install the example plugin")
+    assert done.returncode == 0, done.stderr
+    assert list(target.glob("facecast_teeth_segment-*.dist-info/entry_points.txt"))
+    return target
+
+
+def facecast(args, plugin_path, check=True):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(plugin_path)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+    env.setdefault("OMP_NUM_THREADS", "1")
+    done = subprocess.run([sys.executable, "-m", "facecast", *map(str, args)], capture_output=True,
+                          text=True, env=env, timeout=600)
+    if check:
+        assert done.returncode == 0, done.stderr
+    return done
+
+
+def test_the_plugin_is_invisible_until_installed(synthetic_root, tmp_path):
+    done = subprocess.run([sys.executable, "-m", "facecast", "build", str(synthetic_root), "-o",
+                           str(tmp_path / "m.fcm"), "--segments", "teeth", "-q"],
+                          capture_output=True, text=True, timeout=300,
+                          env=dict(os.environ, OMP_NUM_THREADS="1"))
+    if "teeth" in done.stderr and done.returncode == 0:
+        pytest.skip("facecast-teeth-segment is installed in this environment")
+    assert done.returncode == 2
+    assert "facecast: error: unknown segment model 'teeth'" in done.stderr
+
+
+def test_example_plugin_builds_and_evaluates_through_the_stock_cli(plugin_path, synthetic_root,
+                                                                   tmp_path):
+    model = tmp_path / "teeth.fcm"
+    # the synthetic talker opens its mouth less wide than GRID's: a lower threshold
+    built = facecast(["build", synthetic_root, "-o", model, "--clips", 3, "--segments", "teeth",
+                      "--segment-param", "open=0.05", "-q"], plugin_path)
+    assert "teeth" in built.stderr and "open frames" in built.stderr
+    info = json.loads(facecast(["info", model, "--json"], plugin_path).stdout)
+    assert info["segments"] == "teeth" and list(info["segment_modes"]) == ["teeth"]
+    # the model file is self-contained: reading and rendering it needs no plugin
+    assert json.loads(facecast(["info", model, "--json"], Path(tmp_path)).stdout)["segments"] == "teeth"
+    result = json.loads(facecast(["eval", "segments", model, synthetic_root, "--kbps", 2, "--json",
+                                  "-q"], Path(tmp_path)).stdout)
+    assert result["segment_modes"] == info["segment_modes"]
+    assert result["mouth_open_frames"] > 0
+    unq = result["results"]
+    assert unq["mam"]["mouth_psnr_db"] > unq["whole"]["mouth_psnr_db"]
+    # the plugin's own parameters are checked by facecast, naming the plugin
+    bad = facecast(["build", synthetic_root, "-o", tmp_path / "x.fcm", "--segments", "teeth",
+                    "--segment-param", "gape=1", "-q"], plugin_path, check=False)
+    assert bad.returncode == 2 and "segment model 'teeth': unknown parameter 'gape'" in bad.stderr
+    assert not (tmp_path / "x.fcm").exists()
