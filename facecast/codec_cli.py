@@ -52,19 +52,21 @@ def _seconds(text: str) -> float:
 
 
 def _input_params(model, path: Path, clip_name: str | None):
-    """(pose, c, fps, pts, duration in frames) from a parameter file or a corpus folder's clip."""
+    """(pose, c, fps, pts, duration in frames, name, clip params or None) from a parameter
+    file or a corpus folder's clip (whose frames a multi-segment model needs)."""
     if path.is_dir():
         from facecast.codec_eval import clip_params
         from facecast.corpus import Corpus, open_corpus
         corpus = open_corpus(path)
         clip = corpus.clip(clip_name) if clip_name else corpus.clips[0]
-        items = list(clip_params(model, Corpus(corpus.root, (clip,)), keep_images=False))
+        items = list(clip_params(model, Corpus(corpus.root, (clip,)),
+                                 keep_images=bool(getattr(model, "segments", ()))))
         if not items:
             raise ParamFileError(f"{clip.landmarks}: no frame with landmarks to encode")
         seq = items[0].sequence
-        return seq.pose, seq.c, Fraction(25), seq.pts, seq.n_periods, clip.name
+        return seq.pose, seq.c, Fraction(25), seq.pts, seq.n_periods, clip.name, items[0]
     pose, c, rate, pts = read_params(path)
-    return pose, c, rate, pts, int(pts[-1]) + 1, path.stem
+    return pose, c, rate, pts, int(pts[-1]) + 1, path.stem, None
 
 
 # ---------------------------------------------------------------- encode
@@ -77,10 +79,17 @@ def cmd_encode(args) -> int:
     from facecast.codec.ratecontrol import Sequence, plan_stream, plan_two_pass, window_bytes
 
     model = load_model(args.model)
-    pose, c, rate, pts, periods, name = _input_params(model, Path(args.input), args.clip)
+    pose, c, rate, pts, periods, name, item = _input_params(model, Path(args.input), args.clip)
     if args.save_params:
         write_params(args.save_params, pose, c, rate, pts)
+    segments = getattr(model, "segments", ())
+    if segments and item is None:
+        print(f"facecast: warning: {args.input}: a parameter file carries no segment weights; "
+              "the segments are sent closed (encode a corpus clip to send them)", file=sys.stderr)
     seq = Sequence(pose, c, pts, periods)
+    if segments and item is not None:
+        from facecast.segments_eval import sequence_with_segments
+        seq = sequence_with_segments(model, seq, item.images, item.landmarks)
     if args.one_pass:
         settings, schedule = plan_stream(model, args.kbps, rate, intra_seconds=args.intra,
                                          frames_per_packet=args.frames_per_packet), {}
@@ -88,6 +97,13 @@ def cmd_encode(args) -> int:
         settings, schedule = plan_two_pass(model, args.kbps, seq, rate, intra_seconds=args.intra,
                                            frames_per_packet=args.frames_per_packet)
     encoder, packets = encode_all(settings, seq.frames(), schedule)
+    if segments and item is not None:
+        # The segments code a residual on the render of the c the decoder holds: now
+        # that it is known, recompute them against it and encode again with the same plan.
+        from facecast.segments_eval import sequence_with_segments
+        decoded = {p: (r[:4], r[4:4 + settings.header.n_c]) for p, r in encoder.reconstructions.items()}
+        seq = sequence_with_segments(model, seq, item.images, item.landmarks, decoded)
+        encoder, packets = encode_all(settings, seq.frames(), schedule)
     size = write_stream(args.output, settings.header, packets)
     seconds = periods / float(rate)
     summary = {"stream": str(args.output), "input": name, "frames": len(pose), "packets": len(packets),
@@ -173,6 +189,7 @@ def cmd_decode(args) -> int:
 
     def rendered():
         from facecast.codec.model import render
+        segments = getattr(model, "segments", ())
         last, previous_pts = None, None
         for f in frames:
             if previous_pts is not None:
@@ -180,7 +197,13 @@ def cmd_decode(args) -> int:
                     yield last
             pose = np.array(f.pose, dtype=np.float64)
             pose[2:] += shift
-            last = render(model, pose, f.c, background)
+            if segments and any(w is not None for w in f.segments):
+                from facecast.codec.segments import render_with_segments
+                weights = list(f.segments) + [None] * (len(segments) - len(f.segments))
+                c_full = np.concatenate([f.c, np.zeros(model.t_combined - len(f.c))])
+                last = render_with_segments(model, pose, c_full, weights, background)
+            else:
+                last = render(model, pose, f.c, background)
             previous_pts = f.pts
             yield last
 

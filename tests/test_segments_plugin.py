@@ -92,6 +92,15 @@ def test_example_plugin_builds_and_evaluates_through_the_stock_cli(plugin_path, 
     assert result["mouth_open_frames"] > 0
     unq = result["results"]
     assert unq["mam"]["mouth_psnr_db"] > unq["whole"]["mouth_psnr_db"]
+    # encoded and decoded by the stock CLI: the stream carries the segment's weights
+    stream = tmp_path / "teeth.fcs"
+    encoded = json.loads(facecast(["encode", model, synthetic_root, "--clip", "syn003", "-o", stream,
+                                   "--kbps", 2, "--json"], Path(tmp_path)).stdout)
+    assert encoded["dropped_frames"] == 0 and encoded["kbps"] <= 2.0
+    from facecast.codec.bitstream import read_stream
+    assert read_stream(stream)[0].n_segments == 1
+    decoded = facecast(["decode", model, stream, "-o", tmp_path / "teeth.mp4"], Path(tmp_path))
+    assert "0 packets rejected" in decoded.stderr and (tmp_path / "teeth.mp4").stat().st_size > 0
     # the plugin's own parameters are checked by facecast, naming the plugin
     bad = facecast(["build", synthetic_root, "-o", tmp_path / "x.fcm", "--segments", "teeth",
                     "--segment-param", "gape=1", "-q"], plugin_path, check=False)
