@@ -10,16 +10,6 @@ import sys
 from facecast.errors import FacecastError
 
 
-def _fraction(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
-    if not 0.0 < value <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}")
-    return value
-
-
 def _positive(text: str) -> int:
     try:
         value = int(text)
@@ -38,6 +28,27 @@ def _key_value(text: str) -> tuple[str, float]:
         return key, float(value)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected KEY=NUMBER, got {text!r}") from None
+
+
+def number_in(lo: float, hi: float, what: str, kind: type = float, above_lo: bool = False):
+    """An argparse type: a ``kind`` number in [lo, hi] (``above_lo``: in (lo, hi]), whose
+    error names ``what`` and the range. One checker for every numeric option of the CLI."""
+    interval = f"{'(' if above_lo else '['}{lo:g}, {hi:g}]"
+
+    def check(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not ((lo < value) if above_lo else (lo <= value)) or not value <= hi:
+            raise argparse.ArgumentTypeError(f"expected {what} in {interval}, got {text!r}")
+        return value
+
+    check.__name__ = what.replace(" ", "_")          # argparse names the type in its errors
+    return check
+
+
+_fraction = number_in(0, 1, "a number", above_lo=True)
 
 
 def _emit(result: dict, as_json: bool) -> None:

@@ -20,18 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from facecast.cli import _emit, _positive  # one argument checker and printer for the whole CLI
+from facecast.cli import _emit, _positive, number_in  # the CLI's argument checkers and printer
 from facecast.params import ParamFileError, read_params, write_params  # noqa: F401 (re-exported)
 
 
-def _kbps(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected kbit/s, a positive number, got {text!r}") from None
-    if not 0.05 <= value <= 1000:
-        raise argparse.ArgumentTypeError(f"expected kbit/s in 0.05..1000, got {text!r}")
-    return value
+_kbps = number_in(0.05, 1000, "kbit/s")
 
 
 def _frames_per_packet(text: str) -> int:
@@ -41,14 +34,7 @@ def _frames_per_packet(text: str) -> int:
     return value
 
 
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
-    if not 0 < value <= 60:
-        raise argparse.ArgumentTypeError(f"expected seconds in (0, 60], got {text!r}")
-    return value
+_seconds = number_in(0, 60, "seconds", above_lo=True)
 
 
 def _input_params(model, path: Path, clip_name: str | None):

@@ -14,39 +14,18 @@ import sys
 import threading
 from pathlib import Path
 
-from facecast.cli import _positive
+from facecast.cli import _positive, number_in
 from facecast.codec_cli import _frames_per_packet, _kbps  # the codec's checks
 from facecast.codec_cli import _seconds as _intra
 
 
-def _speed(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a speed factor, got {text!r}") from None
-    if not 0.1 <= value <= 100:
-        raise argparse.ArgumentTypeError(f"expected a speed factor in 0.1..100, got {text!r}")
-    return value
+_speed = number_in(0.1, 100, "a speed factor")
 
 
-def _fps(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected frames per second, got {text!r}") from None
-    if not 1 <= value <= 240:
-        raise argparse.ArgumentTypeError(f"expected frames per second in 1..240, got {text!r}")
-    return value
+_fps = number_in(1, 240, "frames per second")
 
 
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a TCP port, got {text!r}") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"expected a TCP port in 0..65535 (0: any free), got {text!r}")
-    return value
+_port = number_in(0, 65535, "a TCP port (0: any free)", kind=int)
 
 
 def _seconds(text: str) -> float:

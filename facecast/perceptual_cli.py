@@ -13,17 +13,10 @@ import json
 import sys
 from pathlib import Path
 
-from facecast.cli import _positive
+from facecast.cli import _positive, number_in
 
 
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number 0..65535, got {text!r}") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"expected a port number 0..65535, got {text!r}")
-    return value
+_port = number_in(0, 65535, "a port number (0: any free)", kind=int)
 
 
 def _levels(text: str) -> int:

@@ -6,31 +6,15 @@ import json
 import sys
 from pathlib import Path
 
-from facecast.cli import _emit, _positive
+from facecast.cli import _emit, _positive, number_in
 
 CACHE = "out/speech/cache"
 
 
-def _rate(text: str) -> float:
-    import argparse
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not 0.1 <= value <= 10:
-        raise argparse.ArgumentTypeError(f"expected a number in [0.1, 10], got {text!r}")
-    return value
+_rate = number_in(0.1, 10, "a speaking rate")
 
 
-def _seconds(text: str) -> float:
-    import argparse
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
-    if not 0.0 <= value <= 60.0:
-        raise argparse.ArgumentTypeError(f"expected seconds in [0, 60], got {text!r}")
-    return value
+_seconds = number_in(0, 60, "seconds")
 
 
 def cmd_align(args) -> int:
