@@ -132,14 +132,17 @@ def standin_quantise(plan: StandInPlan, c: np.ndarray, weights: list[np.ndarray 
 
 @dataclass
 class Sharpness:
-    """Gradient magnitude summed inside the open mouth, of the original and of each rebuild."""
+    """Gradient magnitude summed inside the open mouth, of each rebuild and of the original
+    frames it was measured on (per rebuild, so that measuring one frame at several rates
+    counts the original once per rate, as the rebuilds are)."""
 
-    original: float = 0.0
     rebuilt: dict[str, float] = field(default_factory=dict)
+    original: dict[str, float] = field(default_factory=dict)
     frames: int = 0
 
     def ratio(self, name: str) -> float:
-        return self.rebuilt.get(name, 0.0) / self.original if self.original else float("nan")
+        base = self.original.get(name, 0.0)
+        return self.rebuilt.get(name, 0.0) / base if base else float("nan")
 
 
 def _gradient(image: np.ndarray) -> np.ndarray:
@@ -277,9 +280,10 @@ def _measure(pools: dict, sharp: Sharpness, image, lm, rebuilt: dict, model) -> 
         pools[name].add(image, out, lm)
     if mouth_is_open(model, lm):
         mask = inner_mouth_mask(lm, image.shape[:2])
-        sharp.original += float(_gradient(image)[mask].sum())
+        original = float(_gradient(image)[mask].sum())
         for name, out in rebuilt.items():
             sharp.rebuilt[name] = sharp.rebuilt.get(name, 0.0) + float(_gradient(out)[mask].sum())
+            sharp.original[name] = sharp.original.get(name, 0.0) + original
         sharp.frames += 1
 
 

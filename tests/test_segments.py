@@ -300,7 +300,7 @@ def test_sharpness_ratio_is_one_for_the_original_and_below_for_a_blur(held_frame
     _, _, image, _ = held_frames[0]
     s = Sharpness(rebuilt={"same": 0.0, "blur": 0.0})
     g = _gradient(image)
-    s.original = float(g.sum())
+    s.original = {"same": float(g.sum()), "blur": float(g.sum())}
     s.rebuilt["same"] = float(_gradient(image.copy()).sum())
     s.rebuilt["blur"] = float(_gradient(cv2.GaussianBlur(image, (7, 7), 2.0)).sum())
     assert s.ratio("same") == pytest.approx(1.0)
