@@ -26,7 +26,7 @@ from facecast.codec.ratecontrol import (Sequence, distortion_weights, fit_rho_co
 from facecast.codec.quantise import RHO
 from facecast.corpus import Clip, Corpus, iter_labelled_frames, iter_video, read_landmarks
 from facecast.errors import CorpusError
-from facecast.evaluate import ErrorPool
+from facecast.evaluate import ErrorPool, held_out_corpus
 from facecast.progress import track
 
 
@@ -38,16 +38,6 @@ class ClipParams:
     images: list[np.ndarray]
     landmarks: list[np.ndarray]
     sequence: Sequence          # pts = frame index; frames without landmarks are gaps
-
-
-def held_out_corpus(model: Model, corpus: Corpus, limit: int | None = None) -> Corpus:
-    """The clips of ``corpus`` the model was not trained on (by name), the first ``limit``."""
-    trained = set(model.meta.get("clips", []))
-    clips = tuple(c for c in corpus.clips if c.name not in trained)[:limit]
-    if not clips:
-        raise CorpusError(f"{corpus.root}: no held-out clips; the model was trained on all "
-                          f"{len(trained)} clips it names")
-    return Corpus(corpus.root, clips)
 
 
 def clip_params(model: Model, corpus: Corpus, keep_images: bool = True):

@@ -65,6 +65,18 @@ class ErrorPool:
         return psnr_from_mse(self.sse[region] / max(self.count[region], 1))
 
 
+def held_out_corpus(model: Model, corpus: Corpus, limit: int | None = None) -> Corpus:
+    """The clips of ``corpus`` the model was not trained on (by name), the first ``limit``.
+
+    The one definition of "held out" that every evaluation uses."""
+    trained = set(model.meta.get("clips", []))
+    clips = tuple(c for c in corpus.clips if c.name not in trained)[:limit]
+    if not clips:
+        raise CorpusError(f"{corpus.root}: no held-out clips; the model was trained on all "
+                          f"{len(trained)} clips it names")
+    return Corpus(corpus.root, clips)
+
+
 def reconstruct(model: Model, corpus: Corpus, progress: bool = True,
                 held_out: bool = False) -> dict:
     """Project every frame of ``corpus`` with its landmarks, render it back, and measure.
@@ -72,11 +84,7 @@ def reconstruct(model: Model, corpus: Corpus, progress: bool = True,
     ``held_out`` skips the clips the model was trained on (by name).
     """
     if held_out:
-        trained = set(model.meta.get("clips", []))
-        corpus = Corpus(corpus.root, tuple(c for c in corpus.clips if c.name not in trained))
-        if not corpus.clips:
-            raise CorpusError(f"{corpus.root}: no held-out clips; the model was trained on all of "
-                              f"the {len(trained)} clips it names")
+        corpus = held_out_corpus(model, corpus)
     pool, report = ErrorPool(), FrameReport()
     render_seconds, frames = 0.0, 0
     for _clip, _index, image, landmarks in iter_labelled_frames(corpus, report, progress):

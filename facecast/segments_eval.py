@@ -50,7 +50,7 @@ from facecast.codec.segments import (is_open, openness, relative_sensitivities,
                                      render_with_segments, segment_weights)
 from facecast.corpus import Corpus, iter_labelled_frames
 from facecast.errors import CorpusError, ModelError
-from facecast.evaluate import ErrorPool
+from facecast.evaluate import ErrorPool, held_out_corpus
 from facecast.plugins.segments import INNER_LIP
 
 DEFAULT_KBPS = (1.0, 2.0, 4.0)
@@ -170,13 +170,7 @@ def inner_mouth_mask(landmarks: np.ndarray, size: tuple[int, int]) -> np.ndarray
 # ---------------------------------------------------------------- the measurement
 
 
-def held_out_clips(model: Model, corpus: Corpus, limit: int | None) -> Corpus:
-    trained = set(model.meta.get("clips", []))
-    clips = tuple(c for c in corpus.clips if c.name not in trained)[:limit]
-    if not clips:
-        raise CorpusError(f"{corpus.root}: no held-out clips; the model was trained on all "
-                          f"{len(trained)} clips it names")
-    return Corpus(corpus.root, clips)
+held_out_clips = held_out_corpus      # the project's one definition (facecast.evaluate)
 
 
 def eval_segments(model: Model, corpus: Corpus, kbps: tuple[float, ...] = DEFAULT_KBPS,

@@ -18,7 +18,7 @@ import numpy as np
 from facecast.codec.model import Model, project, render
 from facecast.corpus import Corpus, iter_video, read_landmarks
 from facecast.errors import CorpusError
-from facecast.evaluate import ErrorPool
+from facecast.evaluate import ErrorPool, held_out_corpus
 from facecast.progress import Progress
 from facecast.track.aam import FittingModel
 from facecast.track.tracker import DEFAULT_THRESHOLD, Tracker
@@ -36,16 +36,9 @@ def nme(tracked: np.ndarray, truth: np.ndarray) -> float:
 def held_out_clips(model: Model, corpus: Corpus, held_out: bool = True,
                    clips: int | None = None) -> Corpus:
     """The clips to evaluate: without the model's training clips, the first ``clips`` of them."""
-    chosen = corpus.clips
     if held_out:
-        trained = set(model.meta.get("clips", []))
-        chosen = tuple(c for c in chosen if c.name not in trained)
-        if not chosen:
-            raise CorpusError(f"{corpus.root}: no held-out clips; the model was trained on all "
-                              f"of the {len(trained)} clips it names")
-    if clips is not None:
-        chosen = chosen[:clips]
-    return Corpus(corpus.root, tuple(chosen))
+        return held_out_corpus(model, corpus, clips)
+    return Corpus(corpus.root, tuple(corpus.clips[:clips]))
 
 
 def evaluate_tracking(model: Model, fitting: FittingModel, corpus: Corpus,
