@@ -126,6 +126,17 @@ def cmd_figure1(args) -> int:
     return 0
 
 
+def cmd_figure4(args) -> int:
+    from facecast.codec.modelio import load_model
+    from facecast.corpus import open_corpus
+    from facecast.figure4 import figure4
+
+    info = figure4(load_model(args.model), open_corpus(args.corpus), args.output, args.kbps,
+                   args.clip, args.frame)
+    print(f"wrote {info['output']}: clip {info['clip']} frame {info['frame']}", file=sys.stderr)
+    return 0
+
+
 def cmd_synthetic(args) -> int:
     from facecast.synthetic import write_synthetic_corpus
 
@@ -209,6 +220,18 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_figure1)
+
+    p = sub.add_parser("figure4", help="the design paper's Figure 4: original, whole-face model and "
+                                       "multi-segment model, segments outlined")
+    p.add_argument("model", help="a model built with --segments mam (or another segment plugin)")
+    p.add_argument("corpus")
+    p.add_argument("-o", "--output", default="docs/figure4.png", help="PNG to write")
+    p.add_argument("--kbps", type=number_in(0.05, 1000, "kbit/s"), default=None,
+                   help="rebuild at this rate (stand-in quantiser; default unquantised)")
+    p.add_argument("--clip", default=None, help="clip to show (default: the first held-out clip)")
+    p.add_argument("--frame", type=number_in(0, 1e6, "a frame index", kind=int), default=None,
+                   help="frame to show (default: the widest-open mouth)")
+    p.set_defaults(func=cmd_figure4)
 
     p = sub.add_parser("synthetic", help="write the synthetic talker corpus")
     p.add_argument("output")

@@ -1,7 +1,7 @@
 """The design paper's Figure 4 on real data: a held-out frame rebuilt by the whole-face
 model and by the multi-segment model (MAM), the segments outlined.
 
-    python -m facecast.figure4 MODEL CORPUS -o docs/figure4.png [--kbps 2]
+    facecast figure4 MODEL CORPUS -o docs/figure4.png [--kbps 2]
 
 MODEL is a model built with ``--segments mam``; its whole-face part alone is the
 conventional model (``facecast.segments_eval`` explains why that is the same
@@ -15,8 +15,6 @@ of unquantised.
 
 from __future__ import annotations
 
-import argparse
-import sys
 
 import cv2
 import numpy as np
@@ -24,7 +22,7 @@ import numpy as np
 from facecast.codec.model import Model, project, render
 from facecast.codec.segments import is_open, openness, render_with_segments, segment_weights
 from facecast.corpus import Corpus, iter_labelled_frames
-from facecast.errors import CorpusError, FacecastError, ModelError
+from facecast.errors import CorpusError, ModelError
 from facecast.segments_eval import (held_out_clips, relative_sensitivities, standin_plan,
                                     standin_quantise)
 
@@ -142,32 +140,3 @@ def figure4(model: Model, corpus: Corpus, output: str, kbps: float | None = None
     plt.close(fig)
     return {"clip": name, "frame": index, "output": str(output), "kbps": kbps,
             "open": {s.name: f for s, f in zip(model.segments, flags)}}
-
-
-def main(argv: list[str] | None = None) -> int:
-    from facecast.codec.modelio import load_model
-    from facecast.corpus import open_corpus
-
-    p = argparse.ArgumentParser(prog="python -m facecast.figure4", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("model")
-    p.add_argument("corpus")
-    p.add_argument("-o", "--output", default="docs/figure4.png")
-    p.add_argument("--kbps", type=float, default=None, help="rebuild at this rate (stand-in quantiser)")
-    p.add_argument("--clip", default=None, help="clip to show (default: the first held-out clip)")
-    p.add_argument("--frame", type=int, default=None, help="frame to show (default: widest-open mouth)")
-    args = p.parse_args(argv)
-    try:
-        if args.kbps is not None and not args.kbps > 0:
-            raise ModelError(f"--kbps: must be positive, got {args.kbps}")
-        info = figure4(load_model(args.model), open_corpus(args.corpus), args.output, args.kbps,
-                       args.clip, args.frame)
-    except FacecastError as exc:
-        print(f"facecast: error: {exc}", file=sys.stderr)
-        return 2
-    print(f"wrote {info['output']}: clip {info['clip']} frame {info['frame']}", file=sys.stderr)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -345,3 +345,18 @@ def test_cli_eval_segments_refuses_a_model_without_segments(model, synthetic_roo
     assert code == 2 and "facecast: error: eval segments: the model has no segments" in err
     code, _, err = _run(["eval", "segments", path, synthetic_root, "--kbps", "-1", "-q"], capsys)
     assert code == 2 and "--kbps" in err
+
+
+def test_cli_figure4_draws_the_three_panels_and_refuses_a_whole_model(mam_file, model, synthetic_root,
+                                                                      tmp_path, capsys):
+    import cv2
+
+    out = tmp_path / "figure4.png"
+    code, _, err = _run(["figure4", mam_file, synthetic_root, "-o", out], capsys)
+    assert code == 0, err
+    image = cv2.imread(str(out))
+    assert image is not None and image.shape[1] > image.shape[0]      # three panels side by side
+    whole = tmp_path / "whole.fcm"
+    save_model(model, whole)
+    code, _, err = _run(["figure4", whole, synthetic_root, "-o", tmp_path / "x.png"], capsys)
+    assert code == 2 and "no segments" in err and not (tmp_path / "x.png").exists()
