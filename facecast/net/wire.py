@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import msgpack
 
+from facecast.codec.bitstream import HEADER_MAX_BYTES, HEADER_MIN_BYTES
 from facecast.errors import FacecastError
 
 __all__ = ["WireError", "Envelope", "HEADER", "PACKET", "END", "KINDS", "ENVELOPE_BYTES",
@@ -49,7 +50,7 @@ KINDS = {HEADER: "HEADER", PACKET: "PACKET", END: "END"}
 # magic, version, kind, flags, reserved, session, counter, send_us, pts_offset
 _ENVELOPE = struct.Struct("<4sBBBBIIQq")
 ENVELOPE_BYTES = _ENVELOPE.size     # 32
-STREAM_HEADER_MIN, STREAM_HEADER_MAX = 49, 49 + 64     # spec/bitstream.md: 49 + ceil(n_c / 4)
+STREAM_HEADER_MIN, STREAM_HEADER_MAX = HEADER_MIN_BYTES, HEADER_MAX_BYTES   # spec/bitstream.md, segments included
 MAX_PACKET_BYTES = 65535
 MAX_INFO_BYTES = 1024
 MAX_FRAMES = 3                      # the most frames any broadcast message has
