@@ -73,6 +73,7 @@ class Player:
         self.fetched_model: str | None = None
         self._background = None
         self._shift = np.zeros(2)
+        self._segments: list[tuple[int, int, tuple]] = []   # (session, pts, segments), newest last
         self.latencies_ms: list[float] = []
         self.network_ms: list[float] = []
         self.lateness_ms: list[float] = []
@@ -150,7 +151,15 @@ class Player:
         self._background = np.full((h, w, 3), 128, np.uint8)
         self._shift = -lo
 
-    def _render(self, vector: np.ndarray) -> np.ndarray | None:
+    def _segments_at(self, stream_time: float) -> tuple:
+        """The segments of the newest decoded frame at or before ``stream_time`` (in frames)."""
+        best = ()
+        for session, pts, segments in self._segments:
+            if session == self.timeline.session and pts <= stream_time + 1e-9:
+                best = segments
+        return best
+
+    def _render(self, vector: np.ndarray, stream_time: float | None = None) -> np.ndarray | None:
         model = self.receiver.model
         if model is None:
             return self.last_frame
@@ -159,6 +168,11 @@ class Player:
         pose = np.array(vector[:4], dtype=np.float64)
         pose[2:] += self._shift
         c = np.concatenate([vector[4:], np.zeros(model.t_combined - len(vector) + 4)])
+        segments = self._segments_at(stream_time) if stream_time is not None and self._segments else ()
+        if getattr(model, "segments", ()) and any(w is not None for w in segments):
+            from facecast.codec.segments import render_with_segments
+            weights = list(segments) + [None] * (len(model.segments) - len(segments))
+            return render_with_segments(model, pose, c, weights[:len(model.segments)], self._background)
         return model.renderer.render(pose, c, self._background)
 
     # ------------------------------------------------------------ state
@@ -227,6 +241,11 @@ class Player:
                 self.session_first_s.append(round((arrival - start) / self.speed, 4))
                 self.session_first_wall.append(round(time.time(), 4))
             self.timeline.add(got.session, got.pts, got.vector, got.send_us, arrival)
+            if got.segments:
+                # Segment weights are not interpolated: a segment opens and closes with
+                # its flag, so each display time shows the newest decoded frame's segments.
+                self._segments.append((got.session, got.pts, got.segments))
+                del self._segments[:-64]
             self.network_ms.append(time.time_ns() / 1e6 - got.send_us / 1e3)
         if self.receiver.header is not header_before and self.receiver.header is not None:
             self.timeline.set_rate(float(self.receiver.header.rate), self.out_fps, self.jitter_frames)
@@ -235,7 +254,7 @@ class Player:
         """Render one output frame (the next one) into the sinks."""
         sample = self.timeline.pop()
         vector = sample.vector
-        frame = self._render(vector) if self.render_frames else None
+        frame = self._render(vector, sample.stream_time) if self.render_frames else None
         wall_us = time.time_ns() / 1e3
         if sample.concealed:
             self.concealed += 1

@@ -360,3 +360,27 @@ def test_cli_figure4_draws_the_three_panels_and_refuses_a_whole_model(mam_file, 
     save_model(model, whole)
     code, _, err = _run(["figure4", whole, synthetic_root, "-o", tmp_path / "x.png"], capsys)
     assert code == 2 and "no segments" in err and not (tmp_path / "x.png").exists()
+
+
+def test_the_player_draws_the_newest_decoded_segments(mam, held_frames):
+    """The live player shows, at each display time, the segments of the newest frame
+    decoded at or before it; without segments (or before any) it draws the plain render."""
+    from types import SimpleNamespace
+
+    from facecast.player.playback import Player
+
+    _, _, image, lm = next(f for f in held_frames if is_open(mam, f[3])[0])
+    pose, c = project(mam, image, lm)
+    weights = segment_weights(mam, image, lm, pose, c)
+    player = Player("tcp://127.0.0.1:1", size=(image.shape[1], image.shape[0]))
+    player.receiver = SimpleNamespace(model=mam, header=None)
+    player.timeline = SimpleNamespace(session=7)
+    vector = np.concatenate([pose, c])
+    plain = player._render(vector, 10.0)
+    player._segments = [(7, 9, tuple(weights)), (7, 12, (None,) * len(weights)), (6, 10, tuple(weights))]
+    drawn = player._render(vector, 10.0)          # pts 9 is the newest at or before 10 (same session)
+    grey = np.full_like(image, 128)
+    assert np.array_equal(plain, render(mam, pose, c, grey))
+    assert np.array_equal(drawn, render_with_segments(mam, pose, c, weights, grey))
+    assert not np.array_equal(drawn, plain)
+    assert np.array_equal(player._render(vector, 12.5), plain)   # pts 12: every segment closed

@@ -42,6 +42,7 @@ class Received:
     vector: np.ndarray
     send_us: int          # publisher clock when its packet left
     arrival: float        # receiver's clock (the caller's) when its packet arrived
+    segments: tuple = ()  # each segment's weights, or None where closed (multi-segment models)
 
 
 class LossModel:
@@ -167,4 +168,4 @@ class Receiver:
         self.pts_offset = env.pts_offset
         self.stats["decoded_frames"] += len(frames)
         return [Received(env.session, env.pts_offset + f.pts, np.concatenate([f.pose, f.c]),
-                         env.send_us, arrival) for f in frames]
+                         env.send_us, arrival, tuple(f.segments)) for f in frames]
