@@ -101,6 +101,21 @@ def test_example_plugin_builds_and_evaluates_through_the_stock_cli(plugin_path, 
     assert read_stream(stream)[0].n_segments == 1
     decoded = facecast(["decode", model, stream, "-o", tmp_path / "teeth.mp4"], Path(tmp_path))
     assert "0 packets rejected" in decoded.stderr and (tmp_path / "teeth.mp4").stat().st_size > 0
+    # and played: served on loopback, fetched by a player that lacks the model, rendered
+    env = dict(os.environ, PYTHONPATH=str(tmp_path), OMP_NUM_THREADS="1")
+    server = subprocess.Popen([sys.executable, "-m", "facecast", "serve", str(model), str(stream),
+                               "--bind", "tcp://127.0.0.1:*", "--loop", "--speed", "4"],
+                              stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
+    try:
+        endpoint = json.loads(server.stderr.readline())["bound"]
+        played = facecast(["play", "--connect", endpoint, "--cache", tmp_path / "cache", "--speed", 4,
+                           "-o", tmp_path / "played.mp4", "--frames", 12, "--json", "--timeout", 60],
+                          Path(tmp_path))
+        assert json.loads(played.stdout)["frames"] == 12
+        assert (tmp_path / "played.mp4").stat().st_size > 0
+    finally:
+        server.terminate()
+        server.wait(10)
     # the plugin's own parameters are checked by facecast, naming the plugin
     bad = facecast(["build", synthetic_root, "-o", tmp_path / "x.fcm", "--segments", "teeth",
                     "--segment-param", "gape=1", "-q"], plugin_path, check=False)
