@@ -24,6 +24,7 @@ from facecast.corpus import Clip, Corpus, Word, read_alignment
 from facecast.errors import CorpusError
 from facecast.progress import track
 from facecast.speech import audio, hmm
+from facecast.speech.cache import read_cache, write_cache
 from facecast.speech.lexicon import SILENCE, UnknownWordError, pronunciations
 from facecast.speech.textgrid import Interval, write_textgrid
 
@@ -54,25 +55,13 @@ def clip_words(clip: Clip) -> ClipWords:
 
 def corpus_features(corpus: Corpus, cache: str | Path | None, progress: bool = True) -> dict[str, np.ndarray]:
     """MFCCs of every clip's audio, cached as one .npz per corpus folder name."""
-    stored: dict[str, np.ndarray] = {}
-    path = None
-    if cache is not None:
-        path = Path(cache) / f"mfcc-{Path(corpus.root).resolve().name}.npz"
-        if path.is_file():
-            try:
-                with np.load(path, allow_pickle=False) as z:
-                    stored = {k: z[k] for k in z.files}
-            except (OSError, ValueError, EOFError):
-                stored = {}
+    path = None if cache is None else Path(cache) / f"mfcc-{Path(corpus.root).resolve().name}.npz"
+    stored = read_cache(path)
     todo = [c for c in corpus.clips if c.name not in stored]
     for clip in track(todo, "audio features", enabled=progress and bool(todo)):
         stored[clip.name] = audio.clip_features(clip.video)
-    if todo and path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".part")
-        with open(tmp, "wb") as f:
-            np.savez(f, **stored)
-        tmp.replace(path)
+    if todo:
+        write_cache(path, stored)
     return {c.name: stored[c.name] for c in corpus.clips}
 
 

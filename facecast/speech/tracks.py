@@ -19,6 +19,7 @@ import numpy as np
 from facecast.codec.model import Model, project
 from facecast.corpus import Clip, Corpus, iter_video, read_landmarks
 from facecast.progress import track
+from facecast.speech.cache import read_cache, write_cache
 
 
 @dataclass(frozen=True)
@@ -60,28 +61,16 @@ def project_clip(model: Model, clip: Clip) -> Track:
 def corpus_tracks(model: Model, corpus: Corpus, cache: str | Path | None = None,
                   progress: bool = True) -> dict[str, Track]:
     """Tracks of every clip of ``corpus``; cached in ``cache`` (a folder) when given."""
-    stored: dict[str, np.ndarray] = {}
-    path = None
-    if cache is not None:
-        path = Path(cache) / f"tracks-{model.model_id[:16]}.npz"
-        if path.is_file():
-            try:
-                with np.load(path, allow_pickle=False) as z:
-                    stored = {k: z[k] for k in z.files}
-            except (OSError, ValueError, EOFError):
-                stored = {}          # a broken cache is rebuilt, never trusted
+    path = None if cache is None else Path(cache) / f"tracks-{model.model_id[:16]}.npz"
+    stored = read_cache(path)
     out: dict[str, Track] = {}
     todo = [clip for clip in corpus.clips if f"{clip.name}.c" not in stored]
     for clip in track(todo, "projecting clips", enabled=progress and bool(todo)):
         t = project_clip(model, clip)
         stored[f"{clip.name}.pose"], stored[f"{clip.name}.c"] = t.pose, t.c
         stored[f"{clip.name}.valid"] = t.valid
-    if todo and path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".part")
-        with open(tmp, "wb") as f:
-            np.savez(f, **stored)
-        tmp.replace(path)
+    if todo:
+        write_cache(path, stored)
     for clip in corpus.clips:
         out[clip.name] = Track(stored[f"{clip.name}.pose"], stored[f"{clip.name}.c"],
                                stored[f"{clip.name}.valid"].astype(bool))
