@@ -40,7 +40,8 @@ import numpy as np
 
 from facecast.codec.model import Model
 from facecast.codec.modelfile import read_model_file, write_model_file
-from facecast.codec.warp import make_reference_frame
+from facecast.codec.modelio import (check_finite, check_shape_and_reference, check_training,
+                                    reference_of)
 from facecast.errors import ModelError, ModelFileError
 
 FORMAT = "facecast-codec-model"
@@ -114,41 +115,16 @@ def load_compact(path: str | os.PathLike) -> Model:
     _check(meta.get("content_version") == CONTENT_VERSION, path, "unknown content version")
     w_s = meta.get("shape_weight")
     _check(isinstance(w_s, float) and w_s > 0 and np.isfinite(w_s), path, "meta 'shape_weight'")
-    p = a["mean_shape"].shape[0]
-    ts = a["shape_modes"].shape[1]
-    n = len(a["pixels"])
+    p, ts, n = check_shape_and_reference(a, path, _check)
     basis = a["appearance_basis"]
     t = basis.shape[1]
-    _check(a["mean_shape"].shape == (p, 2) and p >= 3, path, "mean_shape must be (p, 2)")
-    _check(a["shape_modes"].shape[0] == 2 * p and a["shape_variances"].shape == (ts,), path,
-           "shape_modes and shape_variances disagree")
     _check(a["shape_combined"].shape == (ts, t), path, "shape_combined must be (t_s, t)")
-    _check(a["reference_points"].shape == (p, 2), path, "reference_points must be (p, 2)")
-    tri = a["triangles"]
-    _check(tri.ndim == 2 and tri.shape[1] == 3 and len(tri) > 0 and bool(np.all((tri >= 0) & (tri < p))),
-           path, "triangles must be (T, 3) indices of landmarks")
-    _check(a["pixels"].shape == (n, 2) and n > 0, path, "pixels must be (N, 2)")
-    _check(a["pixel_triangles"].shape == (n,) and bool(np.all(a["pixel_triangles"] < len(tri))), path,
-           "pixel_triangles must name triangles")
     _check(basis.shape == (3 * n, t) and t >= 1 and a["appearance_mean"].shape == (3 * n,), path,
            "appearance_basis must be (3N, t) and appearance_mean (3N,)")
     _check(a["combined_variances"].shape == (t,), path, "combined_variances must be (t,)")
-    for name, arr in a.items():
-        if arr.dtype.kind == "f":
-            _check(bool(np.all(np.isfinite(arr))), path, f"{name} holds NaN or infinity")
-    ref_pts = a["reference_points"]
-    _check(bool(np.all(a["pixels"].max(axis=0) < np.ceil(ref_pts.max(axis=0)) + 2)), path,
-           "pixels lie outside the reference shape")
-    try:
-        ref = make_reference_frame(ref_pts, tri, a["pixels"].astype(np.int32),
-                                   a["pixel_triangles"].astype(np.int32))
-    except ValueError as exc:
-        raise ModelFileError(f"{path}: reference frame: {exc}") from None
-    poses = a.get("training_poses")
-    frames = a.get("training_frames")
-    if poses is not None:
-        _check(frames is not None and poses.shape[1:] == (4,) and frames.shape == (len(poses), 2), path,
-               "training_poses (n, 4) and training_frames (n, 2) must come together")
+    check_finite(a, path, _check)
+    poses, frames = check_training(a, meta, path, _check)
+    ref = reference_of(a, path)
     # Equation (2) unchanged: appearance "modes" P_a Q_a, combined modes [Q_s; I].
     combined = np.concatenate([a["shape_combined"], np.eye(t)], axis=0)
     return Model(
@@ -159,8 +135,7 @@ def load_compact(path: str | os.PathLike) -> Model:
         appearance_variances=np.array(a["combined_variances"]), shape_weight=w_s,
         combined_modes=combined, combined_variances=np.array(a["combined_variances"]),
         meta=meta, model_id=model_id,
-        training_poses=None if poses is None else poses.astype(np.float64),
-        training_frames=None if frames is None else np.array(frames))
+        training_poses=poses, training_frames=frames)
 
 
 def load_any_model(path: str | os.PathLike) -> Model:

@@ -67,6 +67,62 @@ def _check(cond: bool, path, what: str) -> None:
         raise ModelFileError(f"{path}: not a consistent facecast model: {what}")
 
 
+# ---------------------------------------------------------------- checks both model forms share
+# (this file's full model and codec/compact.py's codec model); ``check(cond, path, what)``
+# raises ModelFileError naming the file and the form.
+
+
+def check_shape_and_reference(a: dict, path, check) -> tuple[int, int, int]:
+    """The shape model and reference arrays agree; (landmarks p, shape modes t_s, pixels N)."""
+    p = a["mean_shape"].shape[0]
+    check(a["mean_shape"].shape == (p, 2) and p >= 3, path, "mean_shape must be (p, 2)")
+    ts = a["shape_modes"].shape[1]
+    check(a["shape_modes"].shape[0] == 2 * p, path, "shape_modes rows != 2 * landmarks")
+    check(a["shape_variances"].shape == (ts,), path, "shape_variances length != shape modes")
+    check(a["reference_points"].shape == (p, 2), path, "reference_points must be (p, 2)")
+    tri, pixels = a["triangles"], a["pixels"]
+    check(tri.ndim == 2 and tri.shape[1] == 3 and len(tri) > 0, path, "triangles must be (T, 3)")
+    check(bool(np.all((tri >= 0) & (tri < p))), path, "a triangle names a landmark that does not exist")
+    n = len(pixels)
+    check(pixels.shape == (n, 2) and n > 0 and bool(np.all(pixels >= 0)), path, "pixels must be (N, 2), >= 0")
+    owner = a["pixel_triangles"]
+    check(owner.shape == (n,) and bool(np.all((owner >= 0) & (owner < len(tri)))), path,
+          "pixel_triangles must give each pixel a triangle")
+    # The reference texture is ceil(max) + 2 wide and high (warp.make_reference_frame).
+    check(bool(np.all(pixels.max(axis=0) < np.ceil(a["reference_points"].max(axis=0)) + 2)), path,
+          "pixels lie outside the reference shape")
+    return p, ts, n
+
+
+def check_finite(a: dict, path, check) -> None:
+    for name, arr in a.items():
+        if arr.dtype.kind == "f":
+            check(bool(np.all(np.isfinite(arr))), path, f"{name} holds NaN or infinity")
+
+
+def check_training(a: dict, meta: dict, path, check) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(training poses float64, training frames int32) if the file has them, both checked."""
+    poses, refs = a.get("training_poses"), a.get("training_frames")
+    if poses is None and refs is None:
+        return None, None
+    check(poses is not None and refs is not None and poses.dtype.kind == "f"
+          and refs.dtype.kind == "i" and poses.ndim == 2 and poses.shape[1:] == (4,)
+          and refs.shape == (len(poses), 2), path,
+          "training_poses (n, 4) and training_frames (n, 2) must come together")
+    check(bool(np.all((refs[:, 0] >= 0) & (refs[:, 0] < len(meta.get("clips", []))))), path,
+          "training_frames names a clip not in meta 'clips'")
+    return poses.astype(np.float64), refs.astype(np.int32)
+
+
+def reference_of(a: dict, path):
+    """The reference frame of checked arrays (``check_shape_and_reference`` first)."""
+    try:
+        return make_reference_frame(a["reference_points"], a["triangles"], a["pixels"].astype(np.int32),
+                                    a["pixel_triangles"].astype(np.int32))
+    except ValueError as exc:
+        raise ModelFileError(f"{path}: reference frame: {exc}") from None
+
+
 def load_model(path: str | os.PathLike) -> Model:
     """Read a model file, checking the hash, every array's dtype and the shapes that must agree."""
     meta, a, model_id = read_model_file(path, expect=ARRAYS)
@@ -76,20 +132,7 @@ def load_model(path: str | os.PathLike) -> Model:
            f"content version {version!r}, this facecast reads {CONTENT_VERSION}")
     w_s = meta.get("shape_weight")
     _check(isinstance(w_s, float) and w_s > 0 and np.isfinite(w_s), path, "meta 'shape_weight'")
-    p = a["mean_shape"].shape[0]
-    _check(a["mean_shape"].shape == (p, 2) and p >= 3, path, "mean_shape must be (p, 2)")
-    ts = a["shape_modes"].shape[1]
-    _check(a["shape_modes"].shape[0] == 2 * p, path, "shape_modes rows != 2 * landmarks")
-    _check(a["shape_variances"].shape == (ts,), path, "shape_variances length != shape modes")
-    _check(a["reference_points"].shape == (p, 2), path, "reference_points must be (p, 2)")
-    tri, pixels = a["triangles"], a["pixels"]
-    _check(tri.ndim == 2 and tri.shape[1] == 3 and len(tri) > 0, path, "triangles must be (T, 3)")
-    _check(bool(np.all((tri >= 0) & (tri < p))), path, "a triangle names a landmark that does not exist")
-    n = len(pixels)
-    _check(pixels.shape == (n, 2) and n > 0 and bool(np.all(pixels >= 0)), path, "pixels must be (N, 2), >= 0")
-    owner = a["pixel_triangles"]
-    _check(owner.shape == (n,) and bool(np.all((owner >= 0) & (owner < len(tri)))), path,
-           "pixel_triangles must give each pixel a triangle")
+    p, ts, n = check_shape_and_reference(a, path, _check)
     ta = a["appearance_modes"].shape[1]
     _check(a["appearance_mean"].shape == (3 * n,), path, "appearance_mean length != 3 * pixels")
     _check(a["appearance_modes"].shape[0] == 3 * n, path, "appearance_modes rows != 3 * pixels")
@@ -97,26 +140,10 @@ def load_model(path: str | os.PathLike) -> Model:
     q = a["combined_modes"]
     _check(q.shape[0] == ts + ta and q.shape[1] >= 1, path, "combined_modes rows != shape + appearance modes")
     _check(a["combined_variances"].shape == (q.shape[1],), path, "combined_variances length != combined modes")
-    for name, arr in a.items():
-        if arr.dtype.kind == "f":
-            _check(bool(np.all(np.isfinite(arr))), path, f"{name} holds NaN or infinity")
-    poses, refs = a.get("training_poses"), a.get("training_frames")
-    if poses is not None or refs is not None:
-        _check(poses is not None and refs is not None and poses.dtype == np.float64
-               and refs.dtype == np.int32 and poses.ndim == 2 and poses.shape[1:] == (4,)
-               and refs.shape == (len(poses), 2), path, "training_poses (n, 4) <f8 and "
-               "training_frames (n, 2) <i4 must come together")
-        _check(bool(np.all((refs[:, 0] >= 0) & (refs[:, 0] < len(meta.get("clips", []))))), path,
-               "training_frames names a clip not in meta 'clips'")
+    check_finite(a, path, _check)
+    poses, refs = check_training(a, meta, path, _check)
     segments = _load_segments(meta, a, p, path)
-    ref_pts = a["reference_points"]
-    # The reference texture is ceil(max) + 2 wide and high (warp.make_reference_frame).
-    _check(bool(np.all(pixels.max(axis=0) < np.ceil(ref_pts.max(axis=0)) + 2)), path,
-           "pixels lie outside the reference shape")
-    try:
-        ref = make_reference_frame(ref_pts, tri, pixels, owner)
-    except ValueError as exc:
-        raise ModelFileError(f"{path}: reference frame: {exc}") from None
+    ref = reference_of(a, path)
     return Model(
         mean_shape=np.array(a["mean_shape"]),
         shape_modes=np.array(a["shape_modes"]),
@@ -130,8 +157,8 @@ def load_model(path: str | os.PathLike) -> Model:
         combined_variances=np.array(a["combined_variances"]),
         meta=meta,
         model_id=model_id,
-        training_poses=None if poses is None else np.array(poses),
-        training_frames=None if refs is None else np.array(refs),
+        training_poses=poses,
+        training_frames=refs,
         segments=segments,
     )
 
