@@ -17,6 +17,7 @@ from facecast.codec.bitstream import (MAX_PACKET_BYTES, Decoder, FrameParams, St
 from facecast.codec.encoder import Encoder, EncoderSettings, encode_all
 from facecast.codec.quantise import STEP_TABLE
 from facecast.errors import BitstreamError, FacecastError
+from cli_helpers import run_cli
 
 VECTORS = Path(__file__).resolve().parents[1] / "spec" / "vectors"
 FUZZ = settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -287,14 +288,7 @@ def test_fuzz_headers_and_stream_files(data):
 # ---------------------------------------------------------------- the commands
 
 
-def run(argv, capsys):
-    from facecast.cli import main
-    try:
-        code = main([str(a) for a in argv])
-    except SystemExit as exc:
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
+run = run_cli    # facecast ARGV in process: (exit code, stdout, stderr)
 
 
 @pytest.fixture(scope="module")

@@ -13,20 +13,14 @@ import pytest
 
 from facecast.cli import main
 from facecast.codec.modelfile import model_id_of
+from cli_helpers import run_cli
 
 INFO_KEYS = {"n_train", "n_landmarks", "n_pixels", "t_shape", "t_appearance", "t_combined",
              "variance", "reference", "model_id"}
 EVAL_KEYS = {"frames", "psnr_db", "mouth_psnr_db", "eyes_psnr_db", "fps"}
 
 
-def run(argv, capsys):
-    """``facecast argv`` in process: (exit code, stdout, stderr)."""
-    try:
-        code = main([str(a) for a in argv])
-    except SystemExit as exc:              # argparse reports usage errors this way
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
+run = run_cli    # facecast ARGV in process: (exit code, stdout, stderr)
 
 
 def one_json_object(out: str) -> dict:

@@ -22,6 +22,7 @@ from facecast.plugins.segments import (SegmentModel, SegmentSpec, landmark_rows,
                                        segment_models)
 from facecast.segments_eval import Sharpness, _gradient, standin_plan, standin_quantise
 from facecast.synthetic import talker_shape
+from cli_helpers import run_cli
 
 # The synthetic talker opens its mouth less often than GRID's: a threshold it crosses.
 SYN_PARAMS = {"mouth_open": 0.05}
@@ -309,15 +310,7 @@ def test_sharpness_ratio_is_one_for_the_original_and_below_for_a_blur(held_frame
 
 # --- the command line --------------------------------------------------------------------
 
-def _run(argv, capsys):
-    from facecast.cli import main
-
-    try:
-        code = main([str(a) for a in argv])
-    except SystemExit as exc:
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
+_run = run_cli    # facecast ARGV in process: (exit code, stdout, stderr)
 
 
 def test_cli_builds_a_mam_model_and_refuses_bad_segment_arguments(synthetic_root, tmp_path, capsys):
