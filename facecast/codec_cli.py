@@ -73,7 +73,8 @@ def cmd_encode(args) -> int:
         print(f"facecast: warning: {args.input}: a parameter file carries no segment weights; "
               "the segments are sent closed (encode a corpus clip to send them)", file=sys.stderr)
     seq = Sequence(pose, c, pts, periods)
-    if segments and item is not None:
+    with_segments = bool(segments) and item is not None
+    if with_segments:
         from facecast.segments_eval import sequence_with_segments
         seq = sequence_with_segments(model, seq, item.images, item.landmarks)
     if args.one_pass:
@@ -83,10 +84,9 @@ def cmd_encode(args) -> int:
         settings, schedule = plan_two_pass(model, args.kbps, seq, rate, intra_seconds=args.intra,
                                            frames_per_packet=args.frames_per_packet)
     encoder, packets = encode_all(settings, seq.frames(), schedule)
-    if segments and item is not None:
+    if with_segments:
         # The segments code a residual on the render of the c the decoder holds: now
         # that it is known, recompute them against it and encode again with the same plan.
-        from facecast.segments_eval import sequence_with_segments
         decoded = {p: (r[:4], r[4:4 + settings.header.n_c]) for p, r in encoder.reconstructions.items()}
         seq = sequence_with_segments(model, seq, item.images, item.landmarks, decoded)
         encoder, packets = encode_all(settings, seq.frames(), schedule)
