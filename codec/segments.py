@@ -446,6 +446,25 @@ def segment_renderers(model: Model) -> list[SegmentRenderer]:
     return renderers
 
 
+def sequence_with_segments(model: Model, seq, images, landmarks, decoded: dict | None = None):
+    """``seq`` with each frame's segment weights (None where a segment is closed).
+
+    The weights are residuals on the render of a (pose, c): by default the sequence's
+    own; with ``decoded`` (pts -> (pose, c) a decoder reconstructs, c possibly shorter)
+    those, which is what the decoder will add them to.
+    """
+    from dataclasses import replace
+
+    weights = []
+    for k, (image, lm) in enumerate(zip(images, landmarks)):
+        pose, c = seq.pose[k], seq.c[k]
+        if decoded is not None and int(seq.pts[k]) in decoded:
+            pose, cd = decoded[int(seq.pts[k])]
+            c = np.concatenate([cd, np.zeros(model.t_combined - len(cd))])
+        weights.append(tuple(segment_weights(model, image, lm, pose, c, is_open(model, lm))))
+    return replace(seq, segments=weights)
+
+
 def render_with_segments(model: Model, pose: np.ndarray, c: np.ndarray,
                          weights: Sequence[np.ndarray | None] | None,
                          background: np.ndarray) -> np.ndarray:

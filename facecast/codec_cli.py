@@ -75,7 +75,7 @@ def cmd_encode(args) -> int:
     seq = Sequence(pose, c, pts, periods)
     with_segments = bool(segments) and item is not None
     if with_segments:
-        from facecast.segments_eval import sequence_with_segments
+        from facecast.codec.segments import sequence_with_segments
         seq = sequence_with_segments(model, seq, item.images, item.landmarks)
     if args.one_pass:
         settings, schedule = plan_stream(model, args.kbps, rate, intra_seconds=args.intra,

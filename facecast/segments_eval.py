@@ -297,25 +297,6 @@ def _code(model: Model, kbps: float, seq, settings=None, schedule=None):
     return decoded, len(data), settings, schedule
 
 
-def sequence_with_segments(model: Model, seq, images, landmarks, decoded: dict | None = None):
-    """``seq`` with each frame's segment weights (None where a segment is closed).
-
-    The weights are residuals on the render of a (pose, c): by default the sequence's
-    own; with ``decoded`` (pts -> (pose, c) a decoder reconstructs, c possibly shorter)
-    those, which is what the decoder will add them to.
-    """
-    from dataclasses import replace
-
-    weights = []
-    for k, (image, lm) in enumerate(zip(images, landmarks)):
-        pose, c = seq.pose[k], seq.c[k]
-        if decoded is not None and int(seq.pts[k]) in decoded:
-            pose, cd = decoded[int(seq.pts[k])]
-            c = np.concatenate([cd, np.zeros(model.t_combined - len(cd))])
-        weights.append(tuple(segment_weights(model, image, lm, pose, c, is_open(model, lm))))
-    return replace(seq, segments=weights)
-
-
 def eval_segments_codec(model: Model, corpus: Corpus, whole_model: Model | None = None,
                         kbps: tuple[float, ...] = (2.0,), clips: int | None = 20,
                         progress: bool = True) -> dict:
