@@ -93,7 +93,8 @@ class Model:
 
         For rate control: c's measured weight (ratecontrol.sensitivities) times the
         segment's mean relative sensitivity (segments.relative_sensitivities), times
-        segments.CODEC_WEIGHT_FACTOR.
+        segments.CODEC_WEIGHT_FACTOR, times the segment's importance (its plugin's
+        choice: how much viewers look at it).
         """
         if not self.segments:
             return None
@@ -102,7 +103,8 @@ class Model:
         from facecast.codec.segments import CODEC_WEIGHT_FACTOR, relative_sensitivities
 
         c_weight = float(sensitivities(self)[N_POSE]) * CODEC_WEIGHT_FACTOR
-        return tuple(c_weight * float(np.mean(r)) for r in relative_sensitivities(self))
+        return tuple(c_weight * s.importance * float(np.mean(r))
+                     for s, r in zip(self.segments, relative_sensitivities(self)))
 
     @functools.cached_property
     def renderer(self) -> "Renderer":

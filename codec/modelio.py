@@ -197,10 +197,16 @@ def _load_segments(meta: dict, a: dict, p: int, path) -> tuple:
             if not isinstance(predict, bool):
                 raise TypeError
             magnification, n_open = float(e["magnification"]), int(e["n_open"])
+            # Optional (absent in files written before them): the rule's direction and
+            # the segment's rate-control importance.
+            closed = e.get("closed", False)
+            if not isinstance(closed, bool):
+                raise TypeError
+            importance = float(e.get("importance", 1.0))
         except (KeyError, TypeError, ValueError):
             raise ModelFileError(f"{path}: not a consistent facecast model: {where}: entry needs "
                                  "outline, gap_pairs, width_pair, threshold, feather, predict (bool), "
-                                 "magnification and n_open") from None
+                                 "magnification and n_open; closed (bool) and importance are optional") from None
         mesh, pts, tri = a[key + "mesh"], a[key + "points"], a[key + "triangles"]
         pixels, owner, alpha = a[key + "pixels"], a[key + "pixel_triangles"], a[key + "alpha"]
         mean, modes, var = a[key + "mean"], a[key + "modes"], a[key + "variances"]
@@ -227,6 +233,7 @@ def _load_segments(meta: dict, a: dict, p: int, path) -> tuple:
                f"{where}: mean (3N,), modes (3N, k) and variances (k,) disagree")
         _check(feather > 0 and magnification > 0 and np.isfinite(threshold), path,
                f"{where}: feather and magnification must be > 0, threshold finite")
+        _check(0.01 <= importance <= 100.0, path, f"{where}: importance must be 0.01-100")
         _check(bool(np.all(pixels.max(axis=0) < np.ceil(pts.max(axis=0)) + 2)), path,
                f"{where}: pixels lie outside the segment's mesh")
         try:
@@ -236,7 +243,8 @@ def _load_segments(meta: dict, a: dict, p: int, path) -> tuple:
         out.append(Segment(name=e["name"], mesh=np.array(mesh), outline=outline, gap_pairs=gap_pairs,
                            width_pair=(wa, wb), threshold=threshold, feather=feather, predict=predict,
                            magnification=magnification, n_open=n_open, reference=ref,
-                           alpha=alpha, mean=mean, modes=modes, variances=np.array(var)))
+                           alpha=alpha, mean=mean, modes=modes, variances=np.array(var),
+                           closed=closed, importance=importance))
     return tuple(out)
 
 

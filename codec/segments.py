@@ -77,6 +77,8 @@ class Segment:
     mean: np.ndarray                        # (3N,) float32, pixel-major RGB
     modes: np.ndarray                       # (3N, k) float32, orthonormal
     variances: np.ndarray                   # (k,) float64
+    closed: bool = False                    # in use when openness <= threshold (closed lips)
+    importance: float = 1.0                 # weight of its pixel error in rate control
 
     @property
     def n_modes(self) -> int:
@@ -104,10 +106,16 @@ def openness_batch(spec, shapes: np.ndarray) -> np.ndarray:
     return np.where(width > 0, gaps / np.where(width > 0, width, 1.0), 0.0)
 
 
+def in_use(segment, value):
+    """The openness rule on an ``openness`` value (or array of them): above the
+    threshold, or for a ``closed`` segment at most it (``segment``: Segment or SegmentSpec)."""
+    return value <= segment.threshold if segment.closed else value > segment.threshold
+
+
 def is_open(model: Model, landmarks: np.ndarray) -> list[bool]:
-    """For each segment of ``model``, whether it is open in a face with these landmarks."""
+    """For each segment of ``model``, whether it is open (in use) in a face with these landmarks."""
     lm = check_landmarks(model, landmarks)
-    return [openness(s, lm) > s.threshold for s in model.segments]
+    return [bool(in_use(s, openness(s, lm))) for s in model.segments]
 
 
 # ---------------------------------------------------------------- building
@@ -158,6 +166,8 @@ def resolve_specs(name: str, params: Mapping[str, float] | None,
                 and 0.25 <= s.scale <= 4.0):
             raise ModelError(f"{where}: feather 1-20 px, variance (0, 1], max_modes >= 1, "
                              f"scale 0.25-4 (got {s.feather}, {s.variance}, {s.max_modes}, {s.scale})")
+        if not 0.01 <= float(s.importance) <= 100.0:
+            raise ModelError(f"{where}: importance must be 0.01-100, got {s.importance}")
     return specs, merged
 
 
@@ -203,7 +213,7 @@ def plan_segments(specs: Sequence[SegmentSpec], aligned: np.ndarray, mean_shape:
     face_scale = _rms_radius(reference_points) / _rms_radius(mean_shape)
     for spec in specs:
         mesh = np.asarray(spec.mesh, dtype=np.float64)
-        rows = np.flatnonzero(openness_batch(spec, aligned) > spec.threshold)
+        rows = np.flatnonzero(in_use(spec, openness_batch(spec, aligned)))
         if len(rows) < MIN_OPEN_FRAMES:
             raise ModelError(f"segment {spec.name!r}: open in only {len(rows)} training frames "
                              f"(threshold {spec.threshold}); it needs {MIN_OPEN_FRAMES}")
@@ -270,7 +280,8 @@ def finish_segments(plans: Sequence[SegmentPlan], pca_method: str = "auto") -> t
             predict=bool(spec.predict), magnification=float(plan.magnification), n_open=len(plan.open_rows),
             reference=plan.reference, alpha=plan.alpha,
             mean=fit.mean.astype(np.float32), modes=np.ascontiguousarray(fit.components[:, :k], np.float32),
-            variances=np.asarray(fit.variances[:k], dtype=np.float64)))
+            variances=np.asarray(fit.variances[:k], dtype=np.float64),
+            closed=bool(spec.closed), importance=float(spec.importance)))
         plan.data = np.empty((0, 0), np.float32)          # free the matrix
     return tuple(out)
 
@@ -518,4 +529,5 @@ def segment_meta(segments: Sequence[Segment]) -> list[dict]:
              "gap_pairs": [list(p) for p in s.gap_pairs], "width_pair": list(s.width_pair),
              "threshold": s.threshold, "feather": s.feather, "predict": s.predict,
              "magnification": s.magnification,
-             "n_open": s.n_open} for s in segments]
+             "n_open": s.n_open, "closed": s.closed, "importance": s.importance}
+            for s in segments]

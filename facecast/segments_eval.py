@@ -198,7 +198,7 @@ def eval_segments(model: Model, corpus: Corpus, kbps: tuple[float, ...] = DEFAUL
             raise ModelError("--whole-model: was not built from the same clips as the MAM model")
     n_train = max(int(model.meta.get("n_train") or 1), 1)
     share = [s.n_open / n_train for s in model.segments]
-    rel = [importance * r for r in relative_sensitivities(model)]
+    rel = [importance * s.importance * r for s, r in zip(model.segments, relative_sensitivities(model))]
     seg_var = [s.variances for s in model.segments]
     plans = {}
     wm = model if whole_model is None else whole_model

@@ -13,7 +13,8 @@ name                  segments
 ====================  ===================================================
 ``whole`` (default)   none: the conventional single appearance model
 ``mam``               the mouth (outer-lip outline 48-59, open when the
-                      inner lips 60-67 part; ``lips=0``: its inside only)
+                      inner lips 60-67 part; ``lips=0``: its inside only),
+                      the lips of a closed mouth (``closed_mouth=0``: none)
                       and each eye (36-41, 42-47), the paper's MAM
 ====================  ===================================================
 
@@ -27,14 +28,19 @@ A segment (``SegmentSpec``) is:
   the segment; its pixels are the outline grown by ``feather`` pixels;
 * an **openness rule**: open when the mean distance of the ``gap_pairs`` of
   landmarks over the distance of the ``width_pair`` exceeds ``threshold``
-  (``threshold < 0``: always open);
+  (``threshold < 0``: always open); with ``closed``, the rule is turned round:
+  the segment is in use ("open" to the codec: its weights are sent) when that
+  ratio is at most ``threshold``, e.g. the lips of a closed mouth;
 * its **appearance model**: shape-normalised to the mean of its mesh over the
   open training frames, scaled like the model's reference shape there (so a
   canonical reference magnifies the segments too) times ``scale``; a PCA of
   those frames keeps ``variance`` of the variance, at most ``max_modes`` modes;
 * its **blend**: alpha ramps from 0 at the patch's edge to 1 at ``feather``
   pixels inside (a distance transform), so the segment lies over the whole-face
-  render with no seam.
+  render with no seam;
+* its **importance**: how much an error in its pixels counts against the same
+  error elsewhere in the face when rate control shares the bits (1: plain face
+  MSE; above 1 spends more on the segment, for the regions viewers look at).
 
 A third-party plugin is an object with ``name``, ``defaults`` (a dict of float
 parameters) and ``segments(n_landmarks, **params) -> list[SegmentSpec]``,
@@ -78,6 +84,10 @@ class SegmentSpec:
     # whole-face model's pixels); False: the paper's replacement (zero weights give the
     # segment's mean appearance).
     predict: bool = True
+    # True: in use when mean gap / width <= threshold (a closed mouth's lips), not above it.
+    closed: bool = False
+    # Weight of this segment's pixel error in rate control (1: plain face MSE).
+    importance: float = 1.0
 
 
 class SegmentModel(Protocol):
@@ -146,7 +156,7 @@ class WholeFace:
 
 def mouth_segment(n_landmarks: int, threshold: float, feather: float, variance: float,
                   max_modes: int, scale: float = 1.0, name: str = "mouth",
-                  lips: bool = False) -> SegmentSpec:
+                  lips: bool = False, closed: bool = False, importance: float = 1.0) -> SegmentSpec:
     """The inside of the mouth: inner-lip polygon; mesh over both lips and a ring just outside.
 
     The outer lip is only ~3.5 px above the inner one at the top centre (GRID), so
@@ -160,7 +170,7 @@ def mouth_segment(n_landmarks: int, threshold: float, feather: float, variance: 
     return SegmentSpec(name=name, mesh=mesh, outline=tuple(outline),
                        gap_pairs=((61, 67), (62, 66), (63, 65)), width_pair=(60, 64),
                        threshold=threshold, feather=feather, variance=variance,
-                       max_modes=int(max_modes), scale=scale)
+                       max_modes=int(max_modes), scale=scale, closed=closed, importance=importance)
 
 
 def eye_segment(name: str, points: tuple[int, ...], n_landmarks: int, threshold: float,
@@ -191,16 +201,25 @@ class MultiSegment:
     open when its mean lid gap is more than ``eye_open`` of its width (36-39):
     the ratio's median is 0.30, and blinks fall below 0.15. ``lips`` 1 makes the
     mouth segment the whole mouth (outer-lip outline) rather than its inside.
+
+    ``closed_mouth`` 1 adds a fourth segment, the lips of a *closed* mouth (the
+    same outline, in use exactly when the mouth segment is not): closed lips and an
+    open mouth are two clusters of appearance, each given its own PCA, so the
+    mouth region has a sharp model in every frame. ``mouth_importance`` weights
+    both mouth segments' pixel error in rate control (the mouth is what a
+    lip-reader watches). Both chosen on validation clips (benchmarks/segments_notes.md).
     """
 
     name: str = "mam"
     defaults: Mapping[str, float] = field(default_factory=lambda: {
         "mouth_open": 0.12, "eye_open": 0.18, "feather": 3.0, "variance": 0.95,
-        "mouth_modes": 30.0, "eye_modes": 12.0, "scale": 1.0, "lips": 1.0})
+        "mouth_modes": 30.0, "eye_modes": 12.0, "scale": 1.0, "lips": 1.0,
+        "closed_mouth": 1.0, "mouth_importance": 2.0})
 
     def segments(self, n_landmarks: int, mouth_open: float = 0.12, eye_open: float = 0.18,
                  feather: float = 3.0, variance: float = 0.95, mouth_modes: float = 30.0,
-                 eye_modes: float = 12.0, scale: float = 1.0, lips: float = 1.0) -> list[SegmentSpec]:
+                 eye_modes: float = 12.0, scale: float = 1.0, lips: float = 1.0,
+                 closed_mouth: float = 1.0, mouth_importance: float = 2.0) -> list[SegmentSpec]:
         need_landmarks(self.name, n_landmarks)
         if not 0.0 < variance <= 1.0:
             raise PluginError(f"segment model 'mam': variance must be in (0, 1], got {variance}")
@@ -208,9 +227,17 @@ class MultiSegment:
             raise PluginError(f"segment model 'mam': feather must be 1-10 pixels, got {feather}")
         if mouth_modes < 1 or eye_modes < 1:
             raise PluginError("segment model 'mam': mouth_modes and eye_modes must be at least 1")
+        if not 0.1 <= mouth_importance <= 100.0:
+            raise PluginError(f"segment model 'mam': mouth_importance must be 0.1-100, "
+                              f"got {mouth_importance}")
+        mouths = [mouth_segment(n_landmarks, mouth_open, feather, variance, int(mouth_modes), scale,
+                                lips=bool(lips), importance=mouth_importance)]
+        if closed_mouth and mouth_open >= 0:        # an always-open mouth is never closed
+            mouths.append(mouth_segment(n_landmarks, mouth_open, feather, variance, int(mouth_modes),
+                                        scale, name="closed_mouth", lips=True, closed=True,
+                                        importance=mouth_importance))
         return [
-            mouth_segment(n_landmarks, mouth_open, feather, variance, int(mouth_modes), scale,
-                          lips=bool(lips)),
+            *mouths,
             eye_segment("right_eye", RIGHT_EYE, n_landmarks, eye_open, feather, variance,
                         int(eye_modes), scale),
             eye_segment("left_eye", LEFT_EYE, n_landmarks, eye_open, feather, variance,

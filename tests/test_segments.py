@@ -12,7 +12,7 @@ from facecast.codec.model import project, render
 from facecast.codec.modelfile import read_model_file, write_model_file
 from facecast.codec.modelio import load_model, save_model
 from facecast.codec.procrustes import apply_pose
-from facecast.codec.segments import (is_open, openness, relative_sensitivities, render_with_segments,
+from facecast.codec.segments import (in_use, is_open, openness, relative_sensitivities, render_with_segments,
                                      resolve_specs, segment_variances, segment_weights)
 from facecast.corpus import iter_labelled_frames
 from facecast.errors import ModelError, ModelFileError, PluginError
@@ -72,7 +72,7 @@ def test_every_segment_plugin_keeps_the_contract(name, train_corpus, synthetic_c
     params = {k: (-1.0 if "open" in k else v) for k, v in plugin.defaults.items()}
     model = build_model(train_corpus, variance=0.9, segments=name, segment_params=params,
                         progress=False)[0]
-    assert [s.name for s in model.segments] == [s.name for s in specs]
+    assert [s.name for s in model.segments] == [s.name for s in resolve_specs(name, params, 68)[0]]
     for seg in model.segments:
         assert seg.n_open > 0 and seg.n_modes >= 1
     _, _, image, lm = next(iter(iter_labelled_frames(synthetic_corpus, progress=False)))
@@ -131,10 +131,11 @@ def test_openness_follows_the_mouth_and_the_eyes(mam):
     shut = talker_shape(0.0, 0.0)
     wide = talker_shape(1.0, 1.0)
     names = [s.name for s in mam.segments]
-    assert names == ["mouth", "right_eye", "left_eye"]
-    assert is_open(mam, shut) == [False, False, False]
-    assert is_open(mam, wide) == [True, True, True]
-    assert is_open(mam, talker_shape(1.0, 0.0)) == [True, False, False]
+    assert names == ["mouth", "closed_mouth", "right_eye", "left_eye"]
+    # the closed mouth's lips are in use exactly when the open mouth is not
+    assert is_open(mam, shut) == [False, True, False, False]
+    assert is_open(mam, wide) == [True, False, True, True]
+    assert is_open(mam, talker_shape(1.0, 0.0)) == [True, False, False, False]
 
 
 def test_sub_models_are_trained_on_open_frames_only(mam, train_corpus):
@@ -142,7 +143,7 @@ def test_sub_models_are_trained_on_open_frames_only(mam, train_corpus):
 
     shapes = collect_shapes(train_corpus, progress=False).shapes
     for k, seg in enumerate(mam.segments):
-        expected = sum(openness(seg, s) > seg.threshold for s in shapes)
+        expected = sum(bool(in_use(seg, openness(seg, s))) for s in shapes)
         assert seg.n_open == expected
 
 
@@ -154,6 +155,7 @@ def test_mam_model_round_trips_through_the_file(mam, mam_file):
     for a, b in zip(mam.segments, loaded.segments):
         assert a.name == b.name and a.outline == b.outline and a.gap_pairs == b.gap_pairs
         assert a.threshold == b.threshold and a.predict == b.predict
+        assert a.closed == b.closed and a.importance == b.importance
         for f in ("mesh", "alpha", "mean", "modes", "variances"):
             assert np.array_equal(getattr(a, f), getattr(b, f)), f
         assert np.array_equal(a.reference.pixels, b.reference.pixels)
@@ -162,6 +164,33 @@ def test_mam_model_round_trips_through_the_file(mam, mam_file):
     again = mam_file.parent / "again.fcm"
     assert save_model(loaded, again) == loaded.model_id
     assert again.read_bytes() == mam_file.read_bytes()
+
+
+def test_a_file_without_the_optional_segment_fields_reads_as_open_rule_importance_one(
+        mam_file, tmp_path):
+    def drop(meta, arrays):
+        for e in meta["segment_list"]:
+            e.pop("closed")
+            e.pop("importance")
+    old = load_model(_rewrite(mam_file, tmp_path / "old.fcm", drop))
+    assert [s.closed for s in old.segments] == [False] * len(old.segments)
+    assert [s.importance for s in old.segments] == [1.0] * len(old.segments)
+
+
+def test_closed_mouth_is_the_complement_of_the_mouth_and_importance_scales_its_rate_weight(mam):
+    mouth, closed = mam.segments[0], mam.segments[1]
+    assert (mouth.name, closed.name) == ("mouth", "closed_mouth") and closed.closed
+    assert mouth.threshold == closed.threshold and mouth.gap_pairs == closed.gap_pairs
+    for open_amount in np.linspace(0.0, 1.0, 21):
+        flags = is_open(mam, talker_shape(open_amount, 0.5))
+        assert flags[0] != flags[1]
+    # the rate weight is proportional to the importance (the plugin's mouth_importance)
+    from dataclasses import replace
+    louder = replace(mam, segments=(replace(mouth, importance=3 * mouth.importance),) + mam.segments[1:])
+    assert louder.segment_mse_weights[0] == pytest.approx(3 * mam.segment_mse_weights[0])
+    assert louder.segment_mse_weights[1:] == pytest.approx(mam.segment_mse_weights[1:])
+    with pytest.raises(PluginError, match="mouth_importance"):
+        resolve_specs("mam", {"mouth_importance": 0.0}, 68)
 
 
 def test_a_whole_model_file_holds_no_segment_fields(model, tmp_path):
@@ -193,8 +222,11 @@ def _rewrite(src, dst, edit):
     (lambda m, a: m["segment_list"][1].__setitem__("width_pair", [0, 900]), "name a landmark"),
     (lambda m, a: a.__setitem__("segment02_points", a["segment02_points"][:, ::-1].copy()),
      "folded|outside"),
+    (lambda m, a: m["segment_list"][1].__setitem__("closed", 1), "entry needs"),
+    (lambda m, a: m["segment_list"][0].__setitem__("importance", 0.0), "importance must be"),
+    (lambda m, a: m["segment_list"][0].__setitem__("importance", "high"), "entry needs"),
 ], ids=["no-list", "missing-array", "alpha", "modes-shape", "triangles", "mesh", "entry",
-        "pair", "folded"])
+        "pair", "folded", "closed-not-bool", "importance-zero", "importance-text"])
 def test_a_corrupt_segment_is_refused_naming_the_file(mam_file, tmp_path, edit, message):
     bad = _rewrite(mam_file, tmp_path / "bad.fcm", edit)
     with pytest.raises(ModelFileError, match=message) as info:
@@ -209,7 +241,7 @@ def test_no_segment_weights_is_the_plain_render(mam, held_frames):
     pose, c = project(mam, image, lm)
     plain = render(mam, pose, c, image)
     assert np.array_equal(render_with_segments(mam, pose, c, None, image), plain)
-    assert np.array_equal(render_with_segments(mam, pose, c, [None] * 3, image), plain)
+    assert np.array_equal(render_with_segments(mam, pose, c, [None] * 4, image), plain)
 
 
 def test_segment_weights_are_none_exactly_where_closed(mam, held_frames):
@@ -244,7 +276,7 @@ def test_segments_rebuild_the_open_mouth_better_on_held_out_frames(mam, held_fra
 def test_the_blend_changes_nothing_outside_the_segment_mesh(mam, held_frames):
     _, _, image, lm = next(f for f in held_frames if is_open(mam, f[3])[0])
     pose, c = project(mam, image, lm)
-    w = segment_weights(mam, image, lm, pose, c, [True, False, False])
+    w = segment_weights(mam, image, lm, pose, c, [True, False, False, False])
     w[0] = w[0] + 50.0                       # a loud change, to see where it lands
     plain = render(mam, pose, c, image)
     out = render_with_segments(mam, pose, c, w, image)
@@ -257,12 +289,12 @@ def test_the_blend_changes_nothing_outside_the_segment_mesh(mam, held_frames):
 def test_segment_weights_refuse_bad_input(mam, held_frames):
     _, _, image, lm = held_frames[0]
     pose, c = project(mam, image, lm)
-    with pytest.raises(ModelError, match="3 segments"):
+    with pytest.raises(ModelError, match="4 segments"):
         render_with_segments(mam, pose, c, [None], image)
     with pytest.raises(ModelError, match="'mouth'.*modes"):
-        render_with_segments(mam, pose, c, [np.zeros(999), None, None], image)
+        render_with_segments(mam, pose, c, [np.zeros(999), None, None, None], image)
     with pytest.raises(ModelError, match="NaN"):
-        render_with_segments(mam, pose, c, [np.full(2, np.nan), None, None], image)
+        render_with_segments(mam, pose, c, [np.full(2, np.nan), None, None, None], image)
 
 
 def test_variances_and_sensitivities_for_the_rate_control(mam):
