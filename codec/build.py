@@ -19,7 +19,8 @@ from facecast.codec.model import Model
 from facecast.codec.pca import PCA, modes_for, pca
 from facecast.codec.procrustes import (align_similarity_batch, generalised_procrustes, invert_pose,
                                       normalise_shape)
-from facecast.codec.segments import finish_segments, plan_segments, resolve_specs, sample_segments
+from facecast.codec.segments import (finish_segments, owned_pixel_weights, plan_segments,
+                                     release_owned_pixels, resolve_specs, sample_segments)
 from facecast.codec.warp import ReferenceFrame, make_reference_frame, sample_frame, triangulate
 from facecast.corpus import Corpus, FrameReport, select_frames, iter_labelled_frames, read_landmarks
 from facecast.errors import ModelError
@@ -178,7 +179,10 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
     ref, params = make_reference(mean, reference, reference_params, area)
     specs, seg_params = resolve_specs(segments, segment_params, p)
     plans = plan_segments(specs, aligned, mean, ref.points)
+    owned = owned_pixel_weights(specs, ref, aligned)
     data = sample_appearance(corpus, ref, training, progress)
+    # Pixels that segments own in every frame are theirs to code: c leaves them alone.
+    release_owned_pixels(data, owned)
     app_pca = pca(data, sub_variance, method=pca_method,
                   label="appearance PCA" if progress else None)
     # b_a in blocks, to avoid a second (n, 3N) temporary

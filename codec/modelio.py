@@ -203,10 +203,13 @@ def _load_segments(meta: dict, a: dict, p: int, path) -> tuple:
             if not isinstance(closed, bool):
                 raise TypeError
             importance = float(e.get("importance", 1.0))
+            owns = e.get("owns", False)
+            if not isinstance(owns, bool):
+                raise TypeError
         except (KeyError, TypeError, ValueError):
             raise ModelFileError(f"{path}: not a consistent facecast model: {where}: entry needs "
                                  "outline, gap_pairs, width_pair, threshold, feather, predict (bool), "
-                                 "magnification and n_open; closed (bool) and importance are optional") from None
+                                 "magnification and n_open; closed (bool), importance and owns (bool) are optional") from None
         mesh, pts, tri = a[key + "mesh"], a[key + "points"], a[key + "triangles"]
         pixels, owner, alpha = a[key + "pixels"], a[key + "pixel_triangles"], a[key + "alpha"]
         mean, modes, var = a[key + "mean"], a[key + "modes"], a[key + "variances"]
@@ -244,7 +247,7 @@ def _load_segments(meta: dict, a: dict, p: int, path) -> tuple:
                            width_pair=(wa, wb), threshold=threshold, feather=feather, predict=predict,
                            magnification=magnification, n_open=n_open, reference=ref,
                            alpha=alpha, mean=mean, modes=modes, variances=np.array(var),
-                           closed=closed, importance=importance))
+                           closed=closed, importance=importance, owns=owns))
     return tuple(out)
 
 

@@ -79,6 +79,7 @@ class Segment:
     variances: np.ndarray                   # (k,) float64
     closed: bool = False                    # in use when openness <= threshold (closed lips)
     importance: float = 1.0                 # weight of its pixel error in rate control
+    owns: bool = False                      # the whole-face appearance holds its pixels at the mean
 
     @property
     def n_modes(self) -> int:
@@ -229,6 +230,56 @@ def plan_segments(specs: Sequence[SegmentSpec], aligned: np.ndarray, mean_shape:
     return plans
 
 
+def owned_pixel_weights(specs: Sequence[SegmentSpec], ref: ReferenceFrame,
+                        aligned: np.ndarray) -> np.ndarray | None:
+    """How much each whole-face reference pixel belongs to owning segments, (N,) in [0, 1].
+
+    1 inside an owning segment's outline (placed in the reference shape) from
+    ``feather`` pixels in, ramping to 0 at the outline, as a segment's own alpha
+    ramps outside it, so the whole-face texture and the segment hand over
+    smoothly. None if no segment owns its pixels. Refused unless every training
+    frame (``aligned`` shapes) has an owning segment in use: elsewhere the face
+    would be left at the mean.
+    """
+    owners = [s for s in specs if s.owns]
+    if not owners:
+        return None
+    covered = np.zeros(len(aligned), dtype=bool)
+    for s in owners:
+        covered |= np.asarray(in_use(s, openness_batch(s, aligned)), dtype=bool)
+    if not covered.all():
+        names = ", ".join(repr(s.name) for s in owners)
+        raise ModelError(f"segments {names} own their pixels, but none of them is in use in "
+                         f"{int((~covered).sum())} training frames; an owned region needs a "
+                         "segment in every frame (e.g. an open and a closed mouth)")
+    h, w = ref.size
+    weight = np.zeros(ref.n_pixels, dtype=np.float32)
+    for s in owners:
+        poly = np.zeros((h, w), dtype=np.uint8)
+        outline = (np.asarray(s.mesh, dtype=np.float64) @ ref.points)[list(s.outline)]
+        cv2.fillPoly(poly, [np.round(outline * 16).astype(np.int32)], 1, cv2.LINE_8, 4)
+        dist = cv2.distanceTransform(np.pad(poly, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+        ramp = np.clip((dist - 0.5) / s.feather, 0.0, 1.0)
+        weight = np.maximum(weight, ramp[ref.pixels[:, 1], ref.pixels[:, 0]].astype(np.float32))
+    return weight
+
+
+def release_owned_pixels(data: np.ndarray, weight: np.ndarray | None) -> None:
+    """Pull the owned pixels of the (n, 3N) training textures to their mean, in place.
+
+    The whole-face PCA then finds (nearly) no variance there, and the owning
+    segments, which code the residual on the whole-face render, get all of it.
+    """
+    if weight is None:
+        return
+    keep = np.repeat(1.0 - weight, 3)
+    cols = np.flatnonzero(keep < 1.0)
+    mean = data[:, cols].mean(axis=0, dtype=np.float64).astype(np.float32)
+    for start in range(0, len(data), 2048):          # in blocks: no second (n, 3N) copy
+        block = data[start:start + 2048, cols]
+        data[start:start + 2048, cols] = mean + keep[cols] * (block - mean)
+
+
 def sample_segments(model: Model, plans: Sequence[SegmentPlan], frames: Iterable,
                     poses: np.ndarray, c_all: np.ndarray) -> None:
     """The build's third pass: every open segment of every training frame, as an encoder codes it.
@@ -281,7 +332,7 @@ def finish_segments(plans: Sequence[SegmentPlan], pca_method: str = "auto") -> t
             reference=plan.reference, alpha=plan.alpha,
             mean=fit.mean.astype(np.float32), modes=np.ascontiguousarray(fit.components[:, :k], np.float32),
             variances=np.asarray(fit.variances[:k], dtype=np.float64),
-            closed=bool(spec.closed), importance=float(spec.importance)))
+            closed=bool(spec.closed), importance=float(spec.importance), owns=bool(spec.owns)))
         plan.data = np.empty((0, 0), np.float32)          # free the matrix
     return tuple(out)
 
@@ -529,5 +580,5 @@ def segment_meta(segments: Sequence[Segment]) -> list[dict]:
              "gap_pairs": [list(p) for p in s.gap_pairs], "width_pair": list(s.width_pair),
              "threshold": s.threshold, "feather": s.feather, "predict": s.predict,
              "magnification": s.magnification,
-             "n_open": s.n_open, "closed": s.closed, "importance": s.importance}
+             "n_open": s.n_open, "closed": s.closed, "importance": s.importance, "owns": s.owns}
             for s in segments]

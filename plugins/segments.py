@@ -40,7 +40,12 @@ A segment (``SegmentSpec``) is:
   render with no seam;
 * its **importance**: how much an error in its pixels counts against the same
   error elsewhere in the face when rate control shares the bits (1: plain face
-  MSE; above 1 spends more on the segment, for the regions viewers look at).
+  MSE; above 1 spends more on the segment, for the regions viewers look at);
+* whether it **owns** its pixels: if so, the whole-face appearance model holds
+  the pixels inside its outline at their mean (ramping over ``feather`` pixels)
+  and leaves them to the segments, so c does not describe what they describe.
+  Only for a region that owning segments cover in every frame (an open mouth
+  and a closed one together): the build checks it.
 
 A third-party plugin is an object with ``name``, ``defaults`` (a dict of float
 parameters) and ``segments(n_landmarks, **params) -> list[SegmentSpec]``,
@@ -51,7 +56,7 @@ registered under the entry-point group ``facecast.segment_models``; see
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -88,6 +93,11 @@ class SegmentSpec:
     closed: bool = False
     # Weight of this segment's pixel error in rate control (1: plain face MSE).
     importance: float = 1.0
+    # True: the whole-face appearance model leaves the pixels inside the outline to the
+    # segments (it holds them at their mean), so c spends nothing re-describing them.
+    # Only for a region some owning segment covers in every frame (the mam's mouth and
+    # closed mouth); the build refuses it otherwise.
+    owns: bool = False
 
 
 class SegmentModel(Protocol):
@@ -156,7 +166,8 @@ class WholeFace:
 
 def mouth_segment(n_landmarks: int, threshold: float, feather: float, variance: float,
                   max_modes: int, scale: float = 1.0, name: str = "mouth",
-                  lips: bool = False, closed: bool = False, importance: float = 1.0) -> SegmentSpec:
+                  lips: bool = False, closed: bool = False, importance: float = 1.0,
+                  owns: bool = False) -> SegmentSpec:
     """The inside of the mouth: inner-lip polygon; mesh over both lips and a ring just outside.
 
     The outer lip is only ~3.5 px above the inner one at the top centre (GRID), so
@@ -170,7 +181,8 @@ def mouth_segment(n_landmarks: int, threshold: float, feather: float, variance: 
     return SegmentSpec(name=name, mesh=mesh, outline=tuple(outline),
                        gap_pairs=((61, 67), (62, 66), (63, 65)), width_pair=(60, 64),
                        threshold=threshold, feather=feather, variance=variance,
-                       max_modes=int(max_modes), scale=scale, closed=closed, importance=importance)
+                       max_modes=int(max_modes), scale=scale, closed=closed, importance=importance,
+                       owns=owns)
 
 
 def eye_segment(name: str, points: tuple[int, ...], n_landmarks: int, threshold: float,
@@ -205,7 +217,9 @@ class MultiSegment:
     ``closed_mouth`` 1 adds a fourth segment, the lips of a *closed* mouth (the
     same outline, in use exactly when the mouth segment is not): closed lips and an
     open mouth are two clusters of appearance, each given its own PCA, so the
-    mouth region has a sharp model in every frame. ``mouth_importance`` weights
+    mouth region has a sharp model in every frame; and since one of the two is in use
+    in every frame, they own the mouth's pixels (``owns``): the whole-face appearance
+    model holds them at the mean and c spends nothing there. ``mouth_importance`` weights
     both mouth segments' pixel error in rate control (the mouth is what a
     lip-reader watches). Both chosen on validation clips (benchmarks/segments_notes.md).
     """
@@ -233,9 +247,11 @@ class MultiSegment:
         mouths = [mouth_segment(n_landmarks, mouth_open, feather, variance, int(mouth_modes), scale,
                                 lips=bool(lips), importance=mouth_importance)]
         if closed_mouth and mouth_open >= 0:        # an always-open mouth is never closed
-            mouths.append(mouth_segment(n_landmarks, mouth_open, feather, variance, int(mouth_modes),
-                                        scale, name="closed_mouth", lips=True, closed=True,
-                                        importance=mouth_importance))
+            # Together the two cover the mouth in every frame, so they own its pixels.
+            mouths = [replace(mouths[0], owns=bool(lips)),
+                      mouth_segment(n_landmarks, mouth_open, feather, variance, int(mouth_modes),
+                                    scale, name="closed_mouth", lips=True, closed=True,
+                                    importance=mouth_importance, owns=bool(lips))]
         return [
             *mouths,
             eye_segment("right_eye", RIGHT_EYE, n_landmarks, eye_open, feather, variance,

@@ -155,7 +155,7 @@ def test_mam_model_round_trips_through_the_file(mam, mam_file):
     for a, b in zip(mam.segments, loaded.segments):
         assert a.name == b.name and a.outline == b.outline and a.gap_pairs == b.gap_pairs
         assert a.threshold == b.threshold and a.predict == b.predict
-        assert a.closed == b.closed and a.importance == b.importance
+        assert a.closed == b.closed and a.importance == b.importance and a.owns == b.owns
         for f in ("mesh", "alpha", "mean", "modes", "variances"):
             assert np.array_equal(getattr(a, f), getattr(b, f)), f
         assert np.array_equal(a.reference.pixels, b.reference.pixels)
@@ -172,6 +172,7 @@ def test_a_file_without_the_optional_segment_fields_reads_as_open_rule_importanc
         for e in meta["segment_list"]:
             e.pop("closed")
             e.pop("importance")
+            e.pop("owns")
     old = load_model(_rewrite(mam_file, tmp_path / "old.fcm", drop))
     assert [s.closed for s in old.segments] == [False] * len(old.segments)
     assert [s.importance for s in old.segments] == [1.0] * len(old.segments)
@@ -191,6 +192,40 @@ def test_closed_mouth_is_the_complement_of_the_mouth_and_importance_scales_its_r
     assert louder.segment_mse_weights[1:] == pytest.approx(mam.segment_mse_weights[1:])
     with pytest.raises(PluginError, match="mouth_importance"):
         resolve_specs("mam", {"mouth_importance": 0.0}, 68)
+
+
+def test_owned_mouth_pixels_are_left_to_the_segments(mam, train_corpus):
+    """The mam's two mouth segments own the mouth: the whole-face appearance model holds
+    it at its mean (no mode moves it), and the rest of the face is modelled as before."""
+    from facecast.codec.build import collect_shapes
+    from facecast.codec.procrustes import generalised_procrustes
+    from facecast.codec.segments import owned_pixel_weights
+
+    specs = resolve_specs("mam", SYN_PARAMS, 68)[0]
+    assert [s.owns for s in specs] == [True, True, False, False]
+    aligned = generalised_procrustes(collect_shapes(train_corpus, progress=False).shapes)[1]
+    weight = owned_pixel_weights(specs, mam.reference, aligned)
+    assert weight is not None and weight.max() == 1.0 and 0 < (weight > 0).mean() < 0.2
+    modes = mam.appearance_modes.reshape(mam.reference.n_pixels, 3, -1)
+    owned = np.abs(modes[weight == 1.0]).max()
+    free = np.abs(modes[weight == 0.0]).max()
+    assert owned < 1e-3 * free
+    # without the closed mouth nothing is owned, and the mouth is the whole model's again
+    alone = resolve_specs("mam", {**SYN_PARAMS, "closed_mouth": 0.0}, 68)[0]
+    assert not any(s.owns for s in alone)
+    assert owned_pixel_weights(alone, mam.reference, aligned) is None
+
+
+def test_owning_a_region_some_frames_leave_uncovered_is_refused(train_corpus):
+    from facecast.codec.build import collect_shapes
+    from facecast.codec.procrustes import generalised_procrustes
+    from facecast.codec.segments import owned_pixel_weights
+
+    mouth = resolve_specs("mam", SYN_PARAMS, 68)[0][0]
+    from dataclasses import replace
+    aligned = generalised_procrustes(collect_shapes(train_corpus, progress=False).shapes)[1]
+    with pytest.raises(ModelError, match=r"'mouth' own their pixels, but none of them is in use in \d+"):
+        owned_pixel_weights([replace(mouth, owns=True)], None, aligned)
 
 
 def test_a_whole_model_file_holds_no_segment_fields(model, tmp_path):
@@ -225,8 +260,9 @@ def _rewrite(src, dst, edit):
     (lambda m, a: m["segment_list"][1].__setitem__("closed", 1), "entry needs"),
     (lambda m, a: m["segment_list"][0].__setitem__("importance", 0.0), "importance must be"),
     (lambda m, a: m["segment_list"][0].__setitem__("importance", "high"), "entry needs"),
+    (lambda m, a: m["segment_list"][0].__setitem__("owns", "yes"), "entry needs"),
 ], ids=["no-list", "missing-array", "alpha", "modes-shape", "triangles", "mesh", "entry",
-        "pair", "folded", "closed-not-bool", "importance-zero", "importance-text"])
+        "pair", "folded", "closed-not-bool", "importance-zero", "importance-text", "owns-not-bool"])
 def test_a_corrupt_segment_is_refused_naming_the_file(mam_file, tmp_path, edit, message):
     bad = _rewrite(mam_file, tmp_path / "bad.fcm", edit)
     with pytest.raises(ModelFileError, match=message) as info:
