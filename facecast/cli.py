@@ -131,8 +131,9 @@ def cmd_figure4(args) -> int:
     from facecast.corpus import open_corpus
     from facecast.figure4 import figure4
 
+    whole = None if args.whole_model is None else load_model(args.whole_model)
     info = figure4(load_model(args.model), open_corpus(args.corpus), args.output, args.kbps,
-                   args.clip, args.frame)
+                   args.clip, args.frame, whole_model=whole)
     print(f"wrote {info['output']}: clip {info['clip']} frame {info['frame']}", file=sys.stderr)
     return 0
 
@@ -231,6 +232,9 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--clip", default=None, help="clip to show (default: the first held-out clip)")
     p.add_argument("--frame", type=number_in(0, 1e6, "a frame index", kind=int), default=None,
                    help="frame to show (default: the widest-open mouth)")
+    p.add_argument("--whole-model", default=None,
+                   help="the whole-face model to show (same clips, no segments); needed when "
+                        "the segments own pixels, as the built-in mam's mouth does")
     p.set_defaults(func=cmd_figure4)
 
     p = sub.add_parser("synthetic", help="write the synthetic talker corpus")

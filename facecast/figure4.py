@@ -1,11 +1,14 @@
 """The design paper's Figure 4 on real data: a held-out frame rebuilt by the whole-face
 model and by the multi-segment model (MAM), the segments outlined.
 
-    facecast figure4 MODEL CORPUS -o docs/figure4.png [--kbps 2]
+    facecast figure4 MODEL CORPUS -o docs/figure4.png [--whole-model W.fcm] [--kbps 2]
 
-MODEL is a model built with ``--segments mam``; its whole-face part alone is the
-conventional model (``facecast.segments_eval`` explains why that is the same
-model ``--segments whole`` builds). The frame is the one with the widest-open
+MODEL is a model built with ``--segments mam``. The whole-face panel is
+``--whole-model`` (a model of the same clips without segments, its c cut to the
+MAM's t) or, if none is given, the MAM's own whole-face part, which is the same
+model ``--segments whole`` builds unless the segments own pixels
+(``facecast.segments_eval``): the built-in ``mam``'s do, so it needs
+``--whole-model``. The frame is the one with the widest-open
 mouth (eyes open) in the first held-out clip (or ``--clip``/``--frame``). Top row: the face,
 original | whole | MAM with the open segments outlined where the decoder drew
 them; bottom row: the mouth, three times larger. ``--kbps R`` rebuilds both
@@ -23,8 +26,8 @@ from facecast.codec.model import Model, project, render
 from facecast.codec.segments import is_open, openness, render_with_segments, segment_weights
 from facecast.corpus import Corpus, iter_labelled_frames
 from facecast.errors import CorpusError, ModelError
-from facecast.segments_eval import (held_out_clips, relative_sensitivities, standin_plan,
-                                    standin_quantise)
+from facecast.segments_eval import (held_out_clips, need_whole_model, standin_plan,
+                                    standin_quantise, standin_segment_weights)
 
 
 def pick_frame(model: Model, corpus: Corpus, clip: str | None, frame: int | None):
@@ -51,21 +54,25 @@ def pick_frame(model: Model, corpus: Corpus, clip: str | None, frame: int | None
     return best
 
 
-def rebuild(model: Model, image: np.ndarray, lm: np.ndarray, kbps: float | None):
+def rebuild(model: Model, image: np.ndarray, lm: np.ndarray, kbps: float | None,
+            whole_model: Model | None = None):
     """(whole, mam, landmarks of c, open flags) of one frame, unquantised or at ``kbps``."""
     pose, c = project(model, image, lm)
     flags = is_open(model, lm)
+    wm = model if whole_model is None else whole_model
+    pose_w, c_w = (pose, c) if whole_model is None else project(whole_model, image, lm)
     if kbps is None:
         cq = c
-        whole = render(model, pose, c, image)
+        c_t = np.concatenate([c_w[:model.t_combined], np.zeros(max(len(c_w) - model.t_combined, 0))])
+        whole = render(wm, pose_w, c_t, image)
     else:
         n = max(int(model.meta.get("n_train") or 1), 1)
         share = [s.n_open / n for s in model.segments]
         var = [s.variances for s in model.segments]
-        rel = relative_sensitivities(model)
+        rel = standin_segment_weights(model)
         bits = kbps * 1000.0 / 25.0
-        plan_w = standin_plan(model.combined_variances, [], [], [], bits, use_segments=False)
-        whole = render(model, pose, standin_quantise(plan_w, c, [])[0], image)
+        plan_w = standin_plan(wm.combined_variances, [], [], [], bits, use_segments=False)
+        whole = render(wm, pose_w, standin_quantise(plan_w, c_w, [])[0], image)
         plan = standin_plan(model.combined_variances, var, rel, share, bits)
         cq = standin_quantise(plan, c, [None] * len(flags))[0]
     w = segment_weights(model, image, lm, pose, cq, flags)
@@ -103,7 +110,8 @@ def _box(points: np.ndarray, pad: int, shape) -> tuple[int, int, int, int]:
 
 
 def figure4(model: Model, corpus: Corpus, output: str, kbps: float | None = None,
-            clip: str | None = None, frame: int | None = None) -> dict:
+            clip: str | None = None, frame: int | None = None,
+            whole_model: Model | None = None) -> dict:
     """Write the picture; returns which frame it shows."""
     import matplotlib
     matplotlib.use("Agg")
@@ -111,8 +119,11 @@ def figure4(model: Model, corpus: Corpus, output: str, kbps: float | None = None
 
     if not model.segments:
         raise ModelError("figure4: the model has no segments; build it with --segments mam")
+    need_whole_model(model, whole_model, "figure4")
+    if whole_model is not None and whole_model.segments:
+        raise ModelError("figure4: --whole-model must be a model without segments")
     name, index, image, lm = pick_frame(model, corpus, clip, frame)
-    whole, mam, lm_c, flags = rebuild(model, image, lm, kbps)
+    whole, mam, lm_c, flags = rebuild(model, image, lm, kbps, whole_model)
     face = _box(lm, 6, image.shape)
     mouth = _box(lm[48:68], 8, image.shape)
     zoom = 3

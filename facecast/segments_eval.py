@@ -3,10 +3,13 @@
 ``facecast eval segments MODEL CORPUS`` projects every held-out frame once (pose,
 c and the open segments' weights) and rebuilds it several ways from the *same*
 model file: "whole" draws only the whole-face model (c), "mam" blends the open
-segments over it (d = {c, b_a^i}, design paper 5.2.1). The whole-face part of a
-MAM model is exactly the model ``--segments whole`` builds from the same corpus
-(the segments add to the file, they change nothing else), so this compares the
-two models on identical frames.
+segments over it (d = {c, b_a^i}, design paper 5.2.1). Unless its segments *own*
+pixels, the whole-face part of a MAM model is exactly the model ``--segments
+whole`` builds from the same corpus (the segments add to the file, they change
+nothing else), so this compares the two models on identical frames. The built-in
+``mam``'s mouth segments own the mouth (its whole-face part holds the mouth at the
+mean), so for it "whole" is ``--whole-model`` with its c cut to the MAM's t
+components (the combined PCAs are nested), and ``--whole-model`` is required.
 
 Figures per configuration: face, mouth and eyes PSNR (facecast.evaluate's
 regions and pooling) and the mouth sharpness ratio: the mean gradient magnitude
@@ -21,12 +24,12 @@ Configurations:
   (K in all, counting a segment as sent in every frame, which flatters whole),
   against a whole-face model of the same corpus built with ``--count t + K``
   (``--whole-model``); its first t modes are the MAM's own (the PCAs are nested);
-* equal total bitrate R kbit/s: a STAND-IN for the codec (issue 4's bitstream
-  does not yet carry segment weights): reverse water-filling of a budget of
+* equal total bitrate R kbit/s: a STAND-IN for the codec (``--codec`` runs the
+  real bitstream instead): reverse water-filling of a budget of
   R * 1000 / fps bits a frame over the Gaussian rates of c's components and of
   the segment weights (the latter counted only in the share of frames where the
   segment is open), each component weighted by its face-region MSE per unit²
-  (``segments.relative_sensitivities``); every kept component is quantised with
+  (``segments.relative_sensitivities`` times the segment's importance); every kept component is quantised with
   the uniform step sqrt(12 theta / weight), the rest set to zero. The segment
   weights are computed against the quantised c (closed loop, as a decoder sees
   it). Pose is not quantised (it is the same for both). With ``--whole-model``
@@ -69,6 +72,25 @@ class StandInPlan:
     c_steps: np.ndarray                   # (t,)
     segment_steps: list[np.ndarray]       # one (k_i,) per segment
     bits_per_frame: float                 # the Gaussian rate it spends
+
+
+def owns_pixels(model: Model) -> bool:
+    """Whether some segment owns its pixels (the whole-face part then leaves them at the mean)."""
+    return any(getattr(s, "owns", False) for s in model.segments)
+
+
+def need_whole_model(model: Model, whole_model: Model | None, what: str) -> None:
+    if whole_model is None and owns_pixels(model):
+        owners = ", ".join(s.name for s in model.segments if s.owns)
+        raise ModelError(f"{what}: the model's segments {owners} own their pixels, so its whole-face "
+                         "part does not model them; pass --whole-model W.fcm (a model of the same "
+                         "clips built without segments)")
+
+
+def standin_segment_weights(model: Model, importance: float = 1.0) -> list[np.ndarray]:
+    """Each segment weight's face-MSE weight for the stand-in, relative to a c weight's:
+    ``relative_sensitivities`` times the segment's importance (times ``importance``)."""
+    return [importance * s.importance * r for s, r in zip(model.segments, relative_sensitivities(model))]
 
 
 def _rate(theta: float, v: np.ndarray, share: np.ndarray) -> float:
@@ -198,7 +220,8 @@ def eval_segments(model: Model, corpus: Corpus, kbps: tuple[float, ...] = DEFAUL
             raise ModelError("--whole-model: was not built from the same clips as the MAM model")
     n_train = max(int(model.meta.get("n_train") or 1), 1)
     share = [s.n_open / n_train for s in model.segments]
-    rel = [importance * s.importance * r for s, r in zip(model.segments, relative_sensitivities(model))]
+    need_whole_model(model, whole_model, "eval segments")
+    rel = standin_segment_weights(model, importance)
     seg_var = [s.variances for s in model.segments]
     plans = {}
     wm = model if whole_model is None else whole_model
@@ -220,13 +243,17 @@ def eval_segments(model: Model, corpus: Corpus, kbps: tuple[float, ...] = DEFAUL
         open_counts += flags
         # Segment weights are always computed against the c the decoder holds (closed loop).
         w = segment_weights(model, image, lm, pose, c, flags)
-        rebuilt = {"whole": render(model, pose, c, image),
-                   "mam": render_with_segments(model, pose, c, w, image)}
+        rebuilt = {"mam": render_with_segments(model, pose, c, w, image)}
         if whole_model is not None:
             pose_w, c_w = project(whole_model, image, lm)
             rebuilt["whole_eq"] = render(whole_model, pose_w, c_w, image)
         else:
             pose_w, c_w = pose, c
+        if owns_pixels(model):      # the whole model's first t modes: a t-mode whole-face model
+            c_t = np.concatenate([c_w[:t], np.zeros(max(len(c_w) - t, 0))])
+            rebuilt["whole"] = render(whole_model, pose_w, c_t, image)
+        else:
+            rebuilt["whole"] = render(model, pose, c, image)
         for name, plan in plans.items():
             if name.startswith("mam"):
                 cq, _ = standin_quantise(plan, c, [None] * len(w))
@@ -314,6 +341,7 @@ def eval_segments_codec(model: Model, corpus: Corpus, whole_model: Model | None 
 
     if not model.segments:
         raise ModelError("eval segments: the model has no segments; build it with --segments mam")
+    need_whole_model(model, whole_model, "eval segments --codec")
     wm = model if whole_model is None else whole_model
     corpus = held_out_clips(model, corpus, clips)
     names = [f"{side}@{r:g}" for r in kbps for side in ("whole", "mam")]

@@ -399,6 +399,25 @@ def test_cli_builds_a_mam_model_and_refuses_bad_segment_arguments(synthetic_root
     assert not (tmp_path / "x.fcm").exists()
 
 
+def test_cli_eval_segments_of_a_mam_that_owns_the_mouth_needs_and_uses_a_whole_model(
+        mam_file, model, synthetic_root, tmp_path, capsys):
+    import json
+
+    code, _, err = _run(["eval", "segments", mam_file, synthetic_root, "-q"], capsys)
+    assert code == 2 and "own their pixels" in err and "--whole-model" in err
+    whole = tmp_path / "whole.fcm"
+    save_model(model, whole)
+    code, out, err = _run(["eval", "segments", mam_file, synthetic_root, "--whole-model", whole,
+                           "--kbps", "2", "--frame-step", "4", "--json", "-q"], capsys)
+    assert code == 0, err
+    rows = {r["comparison"]: r for r in json.loads(out)["summary"]}
+    assert set(rows) == {"unquantised", "equal parameters", "2 kbit/s (stand-in)"}
+    for r in rows.values():
+        assert all(np.isfinite(v) for k, v in r.items() if k != "comparison")
+    # the "whole" side is the whole model cut to the MAM's t: never better than all of it
+    assert rows["unquantised"]["psnr_db_whole"] <= rows["equal parameters"]["psnr_db_whole"] + 1e-9
+
+
 def test_cli_eval_segments_refuses_a_model_without_segments(model, synthetic_root, tmp_path, capsys):
     path = tmp_path / "whole.fcm"
     save_model(model, path)
@@ -413,12 +432,15 @@ def test_cli_figure4_draws_the_three_panels_and_refuses_a_whole_model(mam_file, 
     import cv2
 
     out = tmp_path / "figure4.png"
+    whole = tmp_path / "whole.fcm"
+    save_model(model, whole)
+    # the mam's mouth segments own the mouth, so its own whole-face part is no whole-face model
     code, _, err = _run(["figure4", mam_file, synthetic_root, "-o", out], capsys)
+    assert code == 2 and "own their pixels" in err and "--whole-model" in err and not out.exists()
+    code, _, err = _run(["figure4", mam_file, synthetic_root, "-o", out, "--whole-model", whole], capsys)
     assert code == 0, err
     image = cv2.imread(str(out))
     assert image is not None and image.shape[1] > image.shape[0]      # three panels side by side
-    whole = tmp_path / "whole.fcm"
-    save_model(model, whole)
     code, _, err = _run(["figure4", whole, synthetic_root, "-o", tmp_path / "x.png"], capsys)
     assert code == 2 and "no segments" in err and not (tmp_path / "x.png").exists()
 
