@@ -26,7 +26,9 @@ from facecast.codec.ratecontrol import (Sequence, distortion_weights, fit_rho_co
 from facecast.codec.quantise import RHO
 from facecast.corpus import Clip, Corpus, iter_labelled_frames, iter_video, read_landmarks
 from facecast.errors import CorpusError
-from facecast.evaluate import ErrorPool, held_out_corpus
+from facecast.codec.segments import render_with_segments, sequence_with_segments
+from facecast.evaluate import ErrorPool, finite_or_none, held_out_corpus
+from facecast.segments_eval import Sharpness, add_sharpness
 from facecast.progress import track
 
 
@@ -119,7 +121,9 @@ def eval_codec(model: Model, corpus: Corpus, kbps: float, held_out: bool = True,
         shared = plan_stream(model, kbps, 25, sample=training_sample, intra_seconds=intra_seconds,
                              frames_per_packet=frames_per_packet)
     weights = distortion_weights(model)
-    coded, plain = ErrorPool(), ErrorPool()
+    coded, plain, sharp = ErrorPool(), ErrorPool(), Sharpness()
+    if model.segments and not render_frames:
+        raise ValueError("a multi-segment model needs the frames (render_frames) for its segment weights")
     total_bytes = header_bytes = periods = frames = n_clips = dropped = 0
     worst_second, n_c, enc_seconds, dec_seconds = 0.0, [], 0.0, 0.0
     sse, bound_bits, innovation_bits = 0.0, 0.0, 0.0
@@ -129,12 +133,22 @@ def eval_codec(model: Model, corpus: Corpus, kbps: float, held_out: bool = True,
     clips = track(params, f"codec at {kbps:g} kbit/s", total=len(corpus.clips), enabled=progress)
     for item in clips:
         seq = item.sequence
+        if model.segments:          # each open segment's weights, against the projected c
+            seq = sequence_with_segments(model, seq, item.images, item.landmarks)
+        plain_segments = seq.segments
         if shared is None:
             settings, schedule = plan_two_pass(model, kbps, seq, intra_seconds=intra_seconds,
                                                frames_per_packet=frames_per_packet)
         else:
             settings, schedule = shared, {}
         fps = float(settings.header.rate)
+        if model.segments:
+            # Segment weights are residuals on the render of the c the decoder holds:
+            # code once to learn it, then again (same plan) with the weights against
+            # it, as `facecast encode` does.
+            first = code_and_decode(settings, seq, schedule, model)[1]
+            seq = sequence_with_segments(model, seq, item.images, item.landmarks,
+                                         {pts: (f.pose, f.c) for pts, f in first.items()})
         start = time.perf_counter()
         encoder, packets = encode_all(settings, seq.frames(), schedule)
         enc_seconds += time.perf_counter() - start
@@ -157,9 +171,12 @@ def eval_codec(model: Model, corpus: Corpus, kbps: float, held_out: bool = True,
                 clip_sse += float((weights * (x[i] - xq) ** 2).sum())
             if render_frames:
                 image, lm = item.images[i], item.landmarks[i]
-                plain.add(image, render(model, seq.pose[i], seq.c[i], image), lm)
+                plain.add(image, _rebuild(model, seq.pose[i], seq.c[i],
+                                          plain_segments[i] if plain_segments else None, image), lm)
                 if f is not None:
-                    coded.add(image, render(model, f.pose, f.c, image), lm)
+                    out = _rebuild(model, f.pose, f.c, f.segments, image)
+                    coded.add(image, out, lm)
+                    add_sharpness(sharp, model, image, lm, {"coded": out})
         memoryless, first_order = rd_bounds(model, seq, clip_sse / len(x))
         bound_bits += memoryless * len(x)
         innovation_bits += first_order * len(x)
@@ -183,6 +200,8 @@ def eval_codec(model: Model, corpus: Corpus, kbps: float, held_out: bool = True,
         "psnr_loss_db": round(plain.psnr("face") - coded.psnr("face"), 3) if render_frames else None,
         "mouth_psnr_db": round(coded.psnr("mouth"), 3) if render_frames else None,
         "eyes_psnr_db": round(coded.psnr("eyes"), 3) if render_frames else None,
+        "mouth_sharpness_ratio": finite_or_none(sharp.ratio("coded"), 4) if render_frames else None,
+        "segments": [s.name for s in model.segments],
         "bytes": total_bytes,
         "header_bytes": header_bytes,
         "duration_s": round(duration, 3),
@@ -201,6 +220,23 @@ def eval_codec(model: Model, corpus: Corpus, kbps: float, held_out: bool = True,
     }
     out["rd_gap_kbps"] = round(out["kbps"] - out["rd_bound_kbps"], 4)
     return out
+
+
+def _rebuild(model: Model, pose, c, segments, image):
+    """The decoder's picture: the whole-face render, with the open segments if the model has any."""
+    if not model.segments:
+        return render(model, pose, c, image)
+    segs = list(segments or ()) + [None] * (len(model.segments) - len(segments or ()))
+    return render_with_segments(model, pose, c, segs, image)
+
+
+def code_and_decode(settings, seq: Sequence, schedule, model: Model) -> tuple[bytes, dict]:
+    """(stream file bytes, the frames a decoder gets from them by pts) of ``seq`` under ``settings``."""
+    _, packets = encode_all(settings, seq.frames(), schedule)
+    data = stream_bytes(settings.header, packets)
+    header, packet_bytes = split_stream(data)
+    decoder = Decoder(header, model)
+    return data, {f.pts: f for p in packet_bytes for f in decoder.decode(p)}
 
 
 def training_sample(model: Model, corpus: Corpus, n_clips: int = 10) -> list[Sequence]:

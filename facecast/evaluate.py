@@ -43,6 +43,11 @@ def region_masks(landmarks: np.ndarray, size: tuple[int, int]) -> dict[str, np.n
             "eyes": eyes}
 
 
+def finite_or_none(value: float, digits: int) -> float | None:
+    """``value`` rounded, or None (JSON null) if it is not finite (e.g. no open mouth)."""
+    return round(float(value), digits) if np.isfinite(value) else None
+
+
 def psnr_from_mse(mse: float) -> float:
     return float("inf") if mse <= 0 else float(10.0 * np.log10(255.0 ** 2 / mse))
 
@@ -83,16 +88,24 @@ def reconstruct(model: Model, corpus: Corpus, progress: bool = True,
 
     ``held_out`` skips the clips the model was trained on (by name).
     """
+    from facecast.codec.segments import render_with_segments, segment_weights
+    from facecast.segments_eval import Sharpness, add_sharpness
+
     if held_out:
         corpus = held_out_corpus(model, corpus)
     pool, report = ErrorPool(), FrameReport()
+    sharp = Sharpness()
     render_seconds, frames = 0.0, 0
     for _clip, _index, image, landmarks in iter_labelled_frames(corpus, report, progress):
         pose, c = project(model, image, landmarks)
+        # A multi-segment model is rebuilt as a decoder would: c plus its open segments.
+        weights = segment_weights(model, image, landmarks, pose, c) if model.segments else None
         start = time.perf_counter()
-        rebuilt = render(model, pose, c, image)
+        rebuilt = render_with_segments(model, pose, c, weights, image) if model.segments else \
+            render(model, pose, c, image)
         render_seconds += time.perf_counter() - start
         pool.add(image, rebuilt, landmarks)
+        add_sharpness(sharp, model, image, landmarks, {"rebuilt": rebuilt})
         frames += 1
     if frames == 0:
         raise CorpusError(f"{corpus.root}: no frame with landmarks to evaluate")
@@ -103,6 +116,9 @@ def reconstruct(model: Model, corpus: Corpus, progress: bool = True,
         "psnr_db": round(pool.psnr("face"), 3),
         "mouth_psnr_db": round(pool.psnr("mouth"), 3),
         "eyes_psnr_db": round(pool.psnr("eyes"), 3),
+        # mean gradient inside the open mouth, rebuilt over original (segments_eval)
+        "mouth_sharpness_ratio": finite_or_none(sharp.ratio("rebuilt"), 4),
+        "mouth_open_frames": sharp.frames,
         "fps": round(frames / render_seconds, 1) if render_seconds else 0.0,
         "t_combined": model.t_combined,
         "model_id": model.model_id,

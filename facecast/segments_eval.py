@@ -296,9 +296,8 @@ def eval_segments(model: Model, corpus: Corpus, kbps: tuple[float, ...] = DEFAUL
     }
 
 
-def _measure(pools: dict, sharp: Sharpness, image, lm, rebuilt: dict, model) -> None:
-    for name, out in rebuilt.items():
-        pools[name].add(image, out, lm)
+def add_sharpness(sharp: Sharpness, model: Model, image, lm, rebuilt: dict) -> None:
+    """Count one frame's mouth gradients (original and each rebuild) if its mouth is open."""
     if mouth_is_open(model, lm):
         mask = inner_mouth_mask(lm, image.shape[:2])
         original = float(_gradient(image)[mask].sum())
@@ -308,19 +307,20 @@ def _measure(pools: dict, sharp: Sharpness, image, lm, rebuilt: dict, model) -> 
         sharp.frames += 1
 
 
+def _measure(pools: dict, sharp: Sharpness, image, lm, rebuilt: dict, model) -> None:
+    for name, out in rebuilt.items():
+        pools[name].add(image, out, lm)
+    add_sharpness(sharp, model, image, lm, rebuilt)
+
+
 def _code(model: Model, kbps: float, seq, settings=None, schedule=None):
     """Encode ``seq`` with the real codec (planned two-pass unless given); decoded frames by pts."""
-    from facecast.codec.bitstream import Decoder, split_stream, stream_bytes
-    from facecast.codec.encoder import encode_all
     from facecast.codec.ratecontrol import plan_two_pass
+    from facecast.codec_eval import code_and_decode
 
     if settings is None:
         settings, schedule = plan_two_pass(model, kbps, seq)
-    _, packets = encode_all(settings, seq.frames(), schedule)
-    data = stream_bytes(settings.header, packets)
-    header, packet_bytes = split_stream(data)
-    decoder = Decoder(header, model)
-    decoded = {f.pts: f for p in packet_bytes for f in decoder.decode(p)}
+    data, decoded = code_and_decode(settings, seq, schedule, model)
     return decoded, len(data), settings, schedule
 
 

@@ -418,6 +418,34 @@ def test_cli_eval_segments_of_a_mam_that_owns_the_mouth_needs_and_uses_a_whole_m
     assert rows["unquantised"]["psnr_db_whole"] <= rows["equal parameters"]["psnr_db_whole"] + 1e-9
 
 
+def test_eval_reconstruct_and_eval_codec_rebuild_a_mam_with_its_segments(mam, mam_file, synthetic_root,
+                                                                          held_frames, capsys):
+    """Both report the issue's mouth_sharpness_ratio, and draw the open segments as a
+    decoder does: the mam's plain render holds its owned mouth at the mean, so a
+    measure that forgot the segments would lose the mouth."""
+    import json
+
+    from facecast.evaluate import ErrorPool
+
+    code, out, err = _run(["eval", "reconstruct", mam_file, synthetic_root, "--held-out", "--json", "-q"],
+                          capsys)
+    assert code == 0, err
+    rec = json.loads(out)
+    plain = ErrorPool()
+    for _, _, image, lm in held_frames:
+        pose, c = project(mam, image, lm)
+        plain.add(image, render(mam, pose, c, image), lm)
+    assert rec["mouth_psnr_db"] > plain.psnr("mouth") + 1.0
+    assert rec["mouth_open_frames"] > 0 and 0 < rec["mouth_sharpness_ratio"] < 2
+    code, out, err = _run(["eval", "codec", mam_file, synthetic_root, "--kbps", "8", "--clips", "2",
+                           "--json", "-q"], capsys)
+    assert code == 0, err
+    cod = json.loads(out)
+    assert cod["segments"] == [s.name for s in mam.segments]
+    assert 0 < cod["mouth_sharpness_ratio"] < 2 and np.isfinite(cod["mouth_psnr_db"])
+    assert cod["mouth_psnr_db"] > plain.psnr("mouth") and cod["psnr_loss_db"] < 3.0
+
+
 def test_cli_eval_segments_refuses_a_model_without_segments(model, synthetic_root, tmp_path, capsys):
     path = tmp_path / "whole.fcm"
     save_model(model, path)
