@@ -107,6 +107,12 @@ def openness_batch(spec, shapes: np.ndarray) -> np.ndarray:
     return np.where(width > 0, gaps / np.where(width > 0, width, 1.0), 0.0)
 
 
+def owns_pixels(model: Model) -> bool:
+    """Whether some segment owns its pixels: the whole-face part then holds them at the mean,
+    so the model draws a face only with its segments' weights."""
+    return any(getattr(s, "owns", False) for s in model.segments)
+
+
 def in_use(segment, value):
     """The openness rule on an ``openness`` value (or array of them): above the
     threshold, or for a ``closed`` segment at most it (``segment``: Segment or SegmentSpec)."""

@@ -49,7 +49,7 @@ import cv2
 import numpy as np
 
 from facecast.codec.model import Model, project, render
-from facecast.codec.segments import (is_open, openness, relative_sensitivities,
+from facecast.codec.segments import (is_open, openness, owns_pixels, relative_sensitivities,
                                      render_with_segments, segment_weights)
 from facecast.corpus import Corpus, iter_labelled_frames
 from facecast.errors import CorpusError, ModelError
@@ -72,11 +72,6 @@ class StandInPlan:
     c_steps: np.ndarray                   # (t,)
     segment_steps: list[np.ndarray]       # one (k_i,) per segment
     bits_per_frame: float                 # the Gaussian rate it spends
-
-
-def owns_pixels(model: Model) -> bool:
-    """Whether some segment owns its pixels (the whole-face part then leaves them at the mean)."""
-    return any(getattr(s, "owns", False) for s in model.segments)
 
 
 def need_whole_model(model: Model, whole_model: Model | None, what: str) -> None:

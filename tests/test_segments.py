@@ -446,6 +446,14 @@ def test_eval_reconstruct_and_eval_codec_rebuild_a_mam_with_its_segments(mam, ma
     assert cod["mouth_psnr_db"] > plain.psnr("mouth") and cod["psnr_loss_db"] < 3.0
 
 
+def test_an_inventory_is_refused_for_a_model_whose_segments_own_pixels(mam, train_corpus, tmp_path):
+    """Synthesis makes pose and c only; with an owned mouth it would draw the mean mouth."""
+    from facecast.speech.inventory import InventoryError, build_inventory
+
+    with pytest.raises(InventoryError, match="own pixels.*--segments whole"):
+        build_inventory(mam, train_corpus, tmp_path, cache=None, progress=False)
+
+
 def test_cli_eval_segments_refuses_a_model_without_segments(model, synthetic_root, tmp_path, capsys):
     path = tmp_path / "whole.fcm"
     save_model(model, path)

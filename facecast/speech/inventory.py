@@ -74,6 +74,13 @@ class Inventory:
 def build_inventory(model: Model, corpus: Corpus, align_dir: str | Path,
                     cache: str | Path | None = "out/speech/cache", progress: bool = True) -> Inventory:
     """Units from the TextGrids in ``align_dir``, parameters from the corpus landmarks."""
+    from facecast.codec.segments import owns_pixels
+
+    if owns_pixels(model):
+        # Units hold pose and c only: the owned pixels would be drawn at their mean.
+        raise InventoryError("inventory: the model's segments own pixels (the built-in mam's "
+                             "mouth), which synthesis from c alone would leave at the mean; "
+                             "build the inventory from a whole-face model (--segments whole)")
     align_dir = Path(align_dir)
     tracks = corpus_tracks(model, corpus, cache, progress)
     fps = 25.0
