@@ -354,3 +354,20 @@ def test_curve_relay_forwards_only_from_the_publisher_it_knows(model_file, strea
         nothing = _play(wary.endpoint, tmp_path / "cache2").run(frames=10, timeout_s=0.8)
     assert ok["frames"] == 10 and ok["model_fetched"] and trusting.stats["models_fetched"] == 1
     assert nothing["messages"] == 0 and wary.stats["forwarded"] == 0
+
+
+def test_a_parameter_file_is_encoded_for_serving(loaded, tmp_path):
+    """`facecast serve MODEL PARAMS.npz --kbps R`: the file is encoded here, and its
+    packets decode to every frame (this path once failed to unpack its input)."""
+    from fractions import Fraction
+
+    from facecast.net.publisher import encoded_source
+    from facecast.params import write_params
+
+    pose, c = moving_params(loaded, N_FRAMES, seed=3)
+    path = tmp_path / "talk.npz"
+    write_params(path, pose, c, Fraction(25), np.arange(N_FRAMES))
+    source = encoded_source(loaded, path, kbps=4.0)
+    decoded = reference_decode(source.header, source.packets, loaded)
+    assert len(decoded) == N_FRAMES and source.name == "talk"
+    assert source.kbps < 4.0 * 1.3

@@ -446,6 +446,25 @@ def test_eval_reconstruct_and_eval_codec_rebuild_a_mam_with_its_segments(mam, ma
     assert cod["mouth_psnr_db"] > plain.psnr("mouth") and cod["psnr_loss_db"] < 3.0
 
 
+def test_encoding_a_parameter_file_with_an_owning_mam_is_refused_and_writes_nothing(
+        mam, mam_file, held_frames, tmp_path, capsys):
+    from fractions import Fraction
+
+    from facecast.params import write_params
+
+    pose, c = zip(*[project(mam, image, lm) for _, _, image, lm in held_frames[:5]])
+    params = tmp_path / "p.npz"
+    write_params(params, np.array(pose), np.array(c), Fraction(25), np.arange(5))
+    out, saved = tmp_path / "s.fcs", tmp_path / "saved.npz"
+    code, _, err = _run(["encode", mam_file, params, "-o", out, "--kbps", "2",
+                         "--save-params", saved], capsys)
+    assert code == 2 and "carries no segment weights" in err and "own the mouth" in err
+    assert not out.exists() and not saved.exists()
+    from facecast.net.publisher import encoded_source      # serve encodes without segments too
+    with pytest.raises(ModelError, match="own the mouth.*facecast encode"):
+        encoded_source(mam, params, kbps=2.0)
+
+
 def test_an_inventory_is_refused_for_a_model_whose_segments_own_pixels(mam, train_corpus, tmp_path):
     """Synthesis makes pose and c only; with an owned mouth it would draw the mean mouth."""
     from facecast.speech.inventory import InventoryError, build_inventory

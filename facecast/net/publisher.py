@@ -26,7 +26,7 @@ import numpy as np
 import zmq
 
 from facecast.codec.bitstream import Decoder, Packet, StreamHeader, read_stream
-from facecast.errors import BitstreamError
+from facecast.errors import BitstreamError, ModelError
 from facecast.net import wire
 from facecast.net.models import answer_request
 from facecast.net.sockets import MAX_REQUEST_FRAME, Curve, NetError, bind, configure, endpoint_host
@@ -78,7 +78,11 @@ def encoded_source(model, path, kbps: float, intra_seconds: float = 0.5,
     from facecast.codec.ratecontrol import Sequence, plan_stream, plan_two_pass
     from facecast.codec_cli import _input_params
 
-    pose, c, rate, pts, periods, name = _input_params(model, Path(path), clip)
+    pose, c, rate, pts, periods, name, _frames = _input_params(model, Path(path), clip)
+    if any(getattr(s, "owns", False) for s in getattr(model, "segments", ())):
+        # Encoded here the segments are sent closed, which an owned mouth cannot afford.
+        raise ModelError(f"{path}: this model's segments own the mouth, and serve does not code "
+                         "segment weights; `facecast encode` the clip first and serve the stream file")
     seq = Sequence(pose, c, pts, periods)
     if two_pass:
         settings, schedule = plan_two_pass(model, kbps, seq, rate, intra_seconds=intra_seconds,
