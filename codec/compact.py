@@ -64,6 +64,11 @@ ARRAYS = {
 
 def compact_arrays(model: Model, components: int | None = None) -> tuple[dict, dict]:
     """(meta, arrays) of the codec model of ``model``, keeping its first ``components`` c."""
+    if any(getattr(s, "owns", False) for s in model.segments):
+        # A codec model keeps the whole-face part only, which holds an owned mouth at its mean.
+        raise ModelError("the codec model holds no segment sub-models, and this model's segments "
+                         "own pixels (the mam's mouth): compact a whole-face model, or build the "
+                         "mam with --segment-param closed_mouth=0")
     t = model.t_combined if components is None else components
     if not 1 <= t <= model.t_combined:
         raise ModelError(f"components: {t}, the model has 1..{model.t_combined}")

@@ -465,6 +465,12 @@ def test_encoding_a_parameter_file_with_an_owning_mam_is_refused_and_writes_noth
         encoded_source(mam, params, kbps=2.0)
 
 
+def test_a_codec_model_of_a_mam_that_owns_the_mouth_is_refused(mam_file, tmp_path, capsys):
+    out = tmp_path / "codec.fcm"
+    code, _, err = _run(["compact", mam_file, "-o", out], capsys)
+    assert code == 2 and "own pixels" in err and not out.exists()
+
+
 def test_an_inventory_is_refused_for_a_model_whose_segments_own_pixels(mam, train_corpus, tmp_path):
     """Synthesis makes pose and c only; with an owned mouth it would draw the mean mouth."""
     from facecast.speech.inventory import InventoryError, build_inventory
