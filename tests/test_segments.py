@@ -471,6 +471,13 @@ def test_a_codec_model_of_a_mam_that_owns_the_mouth_is_refused(mam_file, tmp_pat
     assert code == 2 and "own pixels" in err and not out.exists()
 
 
+def test_tracking_with_a_mam_that_owns_the_mouth_is_refused(mam):
+    from facecast.track.aam import FittingModel
+
+    with pytest.raises(ModelError, match="tracking: .*own the mouth.*--segments whole"):
+        FittingModel(mam)
+
+
 def test_an_inventory_is_refused_for_a_model_whose_segments_own_pixels(mam, train_corpus, tmp_path):
     """Synthesis makes pose and c only; with an owned mouth it would draw the mean mouth."""
     from facecast.speech.inventory import InventoryError, build_inventory

@@ -43,6 +43,7 @@ import numpy as np
 from facecast.codec.model import Model
 from facecast.codec.procrustes import align_similarity, apply_pose, compose_poses, invert_pose
 from facecast.codec.warp import ReferenceFrame
+from facecast.errors import ModelError
 
 # ITU-R BT.601 luma: the fit works on gray, a fixed linear map of RGB.
 GRAY_WEIGHTS = np.array([0.299, 0.587, 0.114])
@@ -121,6 +122,11 @@ class FittingModel:
                  appearance: "GrayAppearance | None" = None):
         if not (len(strides) == len(n_shape) == len(n_appearance)) or not strides:
             raise ValueError("strides, n_shape and n_appearance need one entry per level")
+        if any(getattr(s, "owns", False) for s in model.segments):
+            # Its whole-face appearance holds the mouth at the mean: the fit would chase that.
+            raise ModelError("tracking: the model's segments own the mouth, so its whole-face "
+                             "appearance holds it at the mean; track with a whole-face model "
+                             "(--segments whole) of the same talker")
         self.model = model
         self.prior_weight = float(prior_weight)
         ref = model.reference
