@@ -64,7 +64,9 @@ ARRAYS = {
 
 def compact_arrays(model: Model, components: int | None = None) -> tuple[dict, dict]:
     """(meta, arrays) of the codec model of ``model``, keeping its first ``components`` c."""
-    if any(getattr(s, "owns", False) for s in model.segments):
+    from facecast.codec.segments import owns_pixels
+
+    if owns_pixels(model):
         # A codec model keeps the whole-face part only, which holds an owned mouth at its mean.
         raise ModelError("the codec model holds no segment sub-models, and this model's segments "
                          "own pixels (the mam's mouth): compact a whole-face model, or build the "

@@ -110,7 +110,7 @@ def openness_batch(spec, shapes: np.ndarray) -> np.ndarray:
 def owns_pixels(model: Model) -> bool:
     """Whether some segment owns its pixels: the whole-face part then holds them at the mean,
     so the model draws a face only with its segments' weights."""
-    return any(getattr(s, "owns", False) for s in model.segments)
+    return any(getattr(s, "owns", False) for s in getattr(model, "segments", ()))
 
 
 def in_use(segment, value):

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from facecast.cli import _emit, _positive, number_in  # the CLI's argument checkers and printer
+from facecast.codec.segments import owns_pixels
 from facecast.errors import ModelError
 from facecast.params import ParamFileError, read_params, write_params  # noqa: F401 (re-exported)
 
@@ -68,7 +69,7 @@ def cmd_encode(args) -> int:
     model = load_model(args.model)
     pose, c, rate, pts, periods, name, item = _input_params(model, Path(args.input), args.clip)
     segments = getattr(model, "segments", ())
-    if segments and item is None and any(getattr(s, "owns", False) for s in segments):
+    if item is None and owns_pixels(model):
         raise ModelError(f"{args.input}: a parameter file carries no segment weights, and this "
                          "model's segments own the mouth (its whole-face part holds it at the "
                          "mean); encode a corpus clip (--clip), whose frames give the weights, "

@@ -79,7 +79,9 @@ def encoded_source(model, path, kbps: float, intra_seconds: float = 0.5,
     from facecast.codec_cli import _input_params
 
     pose, c, rate, pts, periods, name, _frames = _input_params(model, Path(path), clip)
-    if any(getattr(s, "owns", False) for s in getattr(model, "segments", ())):
+    from facecast.codec.segments import owns_pixels
+
+    if owns_pixels(model):
         # Encoded here the segments are sent closed, which an owned mouth cannot afford.
         raise ModelError(f"{path}: this model's segments own the mouth, and serve does not code "
                          "segment weights; `facecast encode` the clip first and serve the stream file")

@@ -122,7 +122,9 @@ class FittingModel:
                  appearance: "GrayAppearance | None" = None):
         if not (len(strides) == len(n_shape) == len(n_appearance)) or not strides:
             raise ValueError("strides, n_shape and n_appearance need one entry per level")
-        if any(getattr(s, "owns", False) for s in model.segments):
+        from facecast.codec.segments import owns_pixels
+
+        if owns_pixels(model):
             # Its whole-face appearance holds the mouth at the mean: the fit would chase that.
             raise ModelError("tracking: the model's segments own the mouth, so its whole-face "
                              "appearance holds it at the mean; track with a whole-face model "
