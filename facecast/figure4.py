@@ -26,7 +26,7 @@ from facecast.codec.model import Model, project, render
 from facecast.codec.segments import is_open, openness, render_with_segments, segment_weights
 from facecast.corpus import Corpus, iter_labelled_frames
 from facecast.errors import CorpusError, ModelError
-from facecast.segments_eval import (held_out_clips, need_whole_model, standin_plan,
+from facecast.segments_eval import (first_components, held_out_clips, need_whole_model, standin_plan,
                                     standin_quantise, standin_segment_weights)
 
 
@@ -63,8 +63,7 @@ def rebuild(model: Model, image: np.ndarray, lm: np.ndarray, kbps: float | None,
     pose_w, c_w = (pose, c) if whole_model is None else project(whole_model, image, lm)
     if kbps is None:
         cq = c
-        c_t = np.concatenate([c_w[:model.t_combined], np.zeros(max(len(c_w) - model.t_combined, 0))])
-        whole = render(wm, pose_w, c_t, image)
+        whole = render(wm, pose_w, first_components(c_w, model.t_combined), image)
     else:
         n = max(int(model.meta.get("n_train") or 1), 1)
         share = [s.n_open / n for s in model.segments]

@@ -82,6 +82,14 @@ def need_whole_model(model: Model, whole_model: Model | None, what: str) -> None
                          "clips built without segments)")
 
 
+def first_components(c: np.ndarray, t: int) -> np.ndarray:
+    """``c`` with every component after the first ``t`` zeroed: a whole model whose combined
+    PCA is nested, drawn as the t-mode model of the same clips."""
+    out = np.array(c, dtype=np.float64, copy=True)
+    out[t:] = 0.0
+    return out
+
+
 def standin_segment_weights(model: Model, importance: float = 1.0) -> list[np.ndarray]:
     """Each segment weight's face-MSE weight for the stand-in, relative to a c weight's:
     ``relative_sensitivities`` times the segment's importance (times ``importance``)."""
@@ -245,8 +253,7 @@ def eval_segments(model: Model, corpus: Corpus, kbps: tuple[float, ...] = DEFAUL
         else:
             pose_w, c_w = pose, c
         if owns_pixels(model):      # the whole model's first t modes: a t-mode whole-face model
-            c_t = np.concatenate([c_w[:t], np.zeros(max(len(c_w) - t, 0))])
-            rebuilt["whole"] = render(whole_model, pose_w, c_t, image)
+            rebuilt["whole"] = render(whole_model, pose_w, first_components(c_w, t), image)
         else:
             rebuilt["whole"] = render(model, pose, c, image)
         for name, plan in plans.items():
