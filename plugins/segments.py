@@ -219,7 +219,8 @@ class MultiSegment:
     open mouth are two clusters of appearance, each given its own PCA, so the
     mouth region has a sharp model in every frame; and since one of the two is in use
     in every frame, they own the mouth's pixels (``owns``): the whole-face appearance
-    model holds them at the mean and c spends nothing there. ``mouth_importance`` weights
+    model holds them at the mean and c spends nothing there (``own_mouth`` 0: it models
+    them as before). ``mouth_importance`` weights
     both mouth segments' pixel error in rate control (the mouth is what a
     lip-reader watches). Both chosen on validation clips (benchmarks/segments_notes.md).
     """
@@ -228,12 +229,13 @@ class MultiSegment:
     defaults: Mapping[str, float] = field(default_factory=lambda: {
         "mouth_open": 0.12, "eye_open": 0.18, "feather": 3.0, "variance": 0.95,
         "mouth_modes": 30.0, "eye_modes": 12.0, "scale": 1.0, "lips": 1.0,
-        "closed_mouth": 1.0, "mouth_importance": 2.0})
+        "closed_mouth": 1.0, "mouth_importance": 2.0, "own_mouth": 1.0})
 
     def segments(self, n_landmarks: int, mouth_open: float = 0.12, eye_open: float = 0.18,
                  feather: float = 3.0, variance: float = 0.95, mouth_modes: float = 30.0,
                  eye_modes: float = 12.0, scale: float = 1.0, lips: float = 1.0,
-                 closed_mouth: float = 1.0, mouth_importance: float = 2.0) -> list[SegmentSpec]:
+                 closed_mouth: float = 1.0, mouth_importance: float = 2.0,
+                 own_mouth: float = 1.0) -> list[SegmentSpec]:
         need_landmarks(self.name, n_landmarks)
         if not 0.0 < variance <= 1.0:
             raise PluginError(f"segment model 'mam': variance must be in (0, 1], got {variance}")
@@ -247,11 +249,12 @@ class MultiSegment:
         mouths = [mouth_segment(n_landmarks, mouth_open, feather, variance, int(mouth_modes), scale,
                                 lips=bool(lips), importance=mouth_importance)]
         if closed_mouth and mouth_open >= 0:        # an always-open mouth is never closed
-            # Together the two cover the mouth in every frame, so they own its pixels.
-            mouths = [replace(mouths[0], owns=bool(lips)),
+            # Together the two cover the mouth in every frame, so they can own its pixels.
+            owns = bool(lips) and bool(own_mouth)
+            mouths = [replace(mouths[0], owns=owns),
                       mouth_segment(n_landmarks, mouth_open, feather, variance, int(mouth_modes),
                                     scale, name="closed_mouth", lips=True, closed=True,
-                                    importance=mouth_importance, owns=bool(lips))]
+                                    importance=mouth_importance, owns=owns)]
         return [
             *mouths,
             eye_segment("right_eye", RIGHT_EYE, n_landmarks, eye_open, feather, variance,

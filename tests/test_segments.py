@@ -176,6 +176,7 @@ def test_a_file_without_the_optional_segment_fields_reads_as_open_rule_importanc
     old = load_model(_rewrite(mam_file, tmp_path / "old.fcm", drop))
     assert [s.closed for s in old.segments] == [False] * len(old.segments)
     assert [s.importance for s in old.segments] == [1.0] * len(old.segments)
+    assert [s.owns for s in old.segments] == [False] * len(old.segments)
 
 
 def test_closed_mouth_is_the_complement_of_the_mouth_and_importance_scales_its_rate_weight(mam):
@@ -214,6 +215,8 @@ def test_owned_mouth_pixels_are_left_to_the_segments(mam, train_corpus):
     alone = resolve_specs("mam", {**SYN_PARAMS, "closed_mouth": 0.0}, 68)[0]
     assert not any(s.owns for s in alone)
     assert owned_pixel_weights(alone, mam.reference, aligned) is None
+    kept = resolve_specs("mam", {**SYN_PARAMS, "own_mouth": 0.0}, 68)[0]
+    assert [s.name for s in kept] == [s.name for s in specs] and not any(s.owns for s in kept)
 
 
 def test_owning_a_region_some_frames_leave_uncovered_is_refused(train_corpus):
