@@ -19,10 +19,10 @@ import numpy as np  # noqa: E402
 from _common import CORPUS, ROOT  # noqa: E402
 from facecast.codec.modelio import load_model  # noqa: E402
 from facecast.corpus import open_corpus  # noqa: E402
-from facecast.speech.inventory import load_inventory, resting_face  # noqa: E402
+from facecast.speech.inventory import load_inventory  # noqa: E402
 from facecast.speech.measures import pearson  # noqa: E402
 from facecast.speech.synth import UnitIndex, select_units, concatenate  # noqa: E402
-from facecast.speech.synth_eval import held_out_clips  # noqa: E402
+from facecast.speech.synth_eval import held_out_clips, recorded_base  # noqa: E402
 from facecast.speech.textgrid import read_phones  # noqa: E402
 from facecast.speech.tracks import corpus_tracks  # noqa: E402
 
@@ -45,8 +45,8 @@ def main() -> None:
         for clip in held.clips:
             targets = read_phones(ROOT / "out/speech" / align / f"{clip.name}.TextGrid")
             tr = tracks[clip.name]
-            rest = resting_face(tr.c, targets[0].label, targets[0].end, inv.fps)
-            syn = concatenate(index, select_units(index, targets).units, targets, len(tr.c), 1.0, rest)
+            base = recorded_base(index, tr.c, targets)
+            syn = concatenate(index, select_units(index, targets).units, targets, len(tr.c), 1.0, base)
             real = tr.c[:, LIP]
             for k in lags:              # k > 0: the synthesis shifted k frames later
                 a = syn[:len(real) - k, LIP] if k >= 0 else syn[-k:, LIP]

@@ -27,11 +27,11 @@ import numpy as np  # noqa: E402
 from _common import CORPUS, OUT, ROOT  # noqa: E402
 from facecast.codec.modelio import load_model  # noqa: E402
 from facecast.corpus import open_corpus, read_landmarks  # noqa: E402
-from facecast.speech.inventory import load_inventory, resting_face  # noqa: E402
+from facecast.speech.inventory import load_inventory  # noqa: E402
 from facecast.speech.lipcheck import lip_gap  # noqa: E402
 from facecast.speech.measures import pearson  # noqa: E402
 from facecast.speech.synth import UnitIndex  # noqa: E402
-from facecast.speech.synth_eval import held_out_clips, trajectories  # noqa: E402
+from facecast.speech.synth_eval import held_out_clips, recorded_base, trajectories  # noqa: E402
 from facecast.speech.textgrid import read_phones  # noqa: E402
 from facecast.speech.tracks import corpus_tracks  # noqa: E402
 
@@ -64,8 +64,8 @@ def main() -> None:
     for n, clip in enumerate(corpus.clips):
         targets = read_phones(ROOT / "out/speech/align" / f"{clip.name}.TextGrid")
         tr = tracks[clip.name]
-        rest = resting_face(tr.c, targets[0].label, targets[0].end, inv.fps)
-        outs, _ = trajectories(index, targets, len(tr.c), rest)
+        base = recorded_base(index, tr.c, targets)
+        outs, _ = trajectories(index, targets, len(tr.c), base)
         t = np.arange(len(tr.c)) / inv.fps
         report["clips"][clip.name] = {}
         for row, k in enumerate((lip, 0)):

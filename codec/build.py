@@ -17,6 +17,7 @@ import numpy as np
 
 from facecast.codec.model import Model
 from facecast.codec.pca import PCA, modes_for, pca
+from facecast.codec.pointsets import take_points
 from facecast.codec.procrustes import (align_similarity_batch, generalised_procrustes, invert_pose,
                                       normalise_shape)
 from facecast.codec.segments import (finish_segments, owned_pixel_weights, plan_segments,
@@ -42,18 +43,20 @@ class TrainingShapes:
 
 
 def collect_shapes(corpus: Corpus, progress: bool = True,
-                   only: Sequence[tuple[str, int]] | None = None) -> TrainingShapes:
+                   only: Sequence[tuple[str, int]] | None = None,
+                   points: tuple[int, ...] | None = None) -> TrainingShapes:
     """Pass 1: the finite landmark rows of every clip; NaN rows are skipped and counted.
 
     With ``only``, just those (clip, frame) pairs are used (the paper's bootstrap from
-    a few labelled frames); a pair past the end of its clip's landmarks is an error."""
+    a few labelled frames); a pair past the end of its clip's landmarks is an error.
+    With ``points``, only those landmarks of each frame (codec/pointsets.py)."""
     report = FrameReport()
     shapes, frames = [], []
     n_points = None
     wanted = None if only is None else select_frames(corpus, only)
     clips = [c for c in corpus.clips if wanted is None or c.name in wanted]
     for clip in track(clips, "reading landmarks", enabled=progress):
-        lm = read_landmarks(clip)
+        lm = take_points(points, read_landmarks(clip), str(clip.landmarks))
         if n_points is None:
             n_points = lm.shape[1]
         elif lm.shape[1] != n_points:
@@ -109,7 +112,7 @@ def make_reference(mean_shape: np.ndarray, name: str, params: Mapping[str, float
 
 
 def sample_appearance(corpus: Corpus, ref: ReferenceFrame, training: TrainingShapes,
-                      progress: bool = True) -> np.ndarray:
+                      progress: bool = True, points: tuple[int, ...] | None = None) -> np.ndarray:
     """Pass 2: every training frame shape-normalised, (n, 3N) float32."""
     n = len(training.frames)
     data = np.empty((n, 3 * ref.n_pixels), dtype=np.float32)
@@ -118,11 +121,25 @@ def sample_appearance(corpus: Corpus, ref: ReferenceFrame, training: TrainingSha
             corpus, progress=progress, frames=training.frames):
         if row >= n or (clip, index) != training.frames[row]:
             raise ModelError(f"{corpus.root}: frame {clip}:{index} was not in the landmark pass")
-        data[row] = sample_frame(ref, image, landmarks).ravel()
+        data[row] = sample_frame(ref, image, take_points(points, landmarks, clip)).ravel()
         row += 1
     if row != n:
         raise ModelError(f"{corpus.root}: decoded {row} frames, the landmarks promised {n}")
     return data
+
+
+def centre_clips(x: np.ndarray, frames: list[tuple[str, int]]) -> None:
+    """In place: each clip's rows of ``x`` moved to the mean of all rows (their spread kept).
+
+    What then remains for the PCAs is the variation inside recordings, as in the
+    paper's one-sitting corpus; differences between recordings (lighting, camera,
+    head placement) are constant within a clip and no longer take the first modes."""
+    names = [name for name, _ in frames]
+    overall = x.mean(axis=0)
+    start = 0
+    for end in [i for i in range(1, len(names)) if names[i] != names[i - 1]] + [len(names)]:
+        x[start:end] -= (x[start:end].mean(axis=0) - overall).astype(x.dtype)
+        start = end
 
 
 def combined_pca(b_s: np.ndarray, b_a: np.ndarray, shape_weight: float,
@@ -150,6 +167,7 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
                 sub_variance: float | None = None, pca_method: str = "auto",
                 progress: bool = True, frames: Sequence[tuple[str, int]] | None = None,
                 segments: str = "whole", segment_params: Mapping[str, float] | None = None,
+                points: tuple[int, ...] | None = None, centre: bool = False,
                 ) -> tuple[Model, FrameReport]:
     """Build the combined model of ``corpus``.
 
@@ -167,22 +185,34 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
     segments, segment_params : the segment-model plugin (plugins/segments.py) and its
         parameters; each segment's appearance PCA is trained on the frames where
         it is open (design paper 5.2.1).
+    points : build on only these landmarks of each frame, a region model
+        (codec/pointsets.py); stored in ``meta["points"]``.
+    centre : remove each clip's mean (aligned shape and texture) before the PCAs,
+        so the modes describe variation within recordings (``centre_clips``).
     """
     if sub_variance is None:
         sub_variance = variance
-    training = collect_shapes(corpus, progress, only=frames)
+    if centre and frames is not None:
+        raise ModelError("centre: a clip's mean needs its whole recording, not a few labelled frames")
+    training = collect_shapes(corpus, progress, only=frames, points=points)
     used = [c for c in corpus.clips if c.name in {name for name, _ in training.frames}]
     mean, aligned, _ = generalised_procrustes(training.shapes)
     n, p, _ = aligned.shape
+    if centre:
+        flat = aligned.reshape(n, 2 * p)
+        centre_clips(flat, training.frames)
+        aligned = flat.reshape(n, p, 2)
     shape_pca = pca(aligned.reshape(n, 2 * p), sub_variance, method="exact")
     area = float(np.mean([hull_area(s) for s in training.shapes[:: max(1, n // 500)]]))
     ref, params = make_reference(mean, reference, reference_params, area)
     specs, seg_params = resolve_specs(segments, segment_params, p)
     plans = plan_segments(specs, aligned, mean, ref.points)
     owned = owned_pixel_weights(specs, ref, aligned)
-    data = sample_appearance(corpus, ref, training, progress)
+    data = sample_appearance(corpus, ref, training, progress, points)
     # Pixels that segments own in every frame are theirs to code: c leaves them alone.
     release_owned_pixels(data, owned)
+    if centre:
+        centre_clips(data, training.frames)
     app_pca = pca(data, sub_variance, method=pca_method,
                   label="appearance PCA" if progress else None)
     # b_a in blocks, to avoid a second (n, 3N) temporary
@@ -213,6 +243,10 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
         "pca_method": pca_method,
         "segments": segments,
     }
+    if points is not None:
+        meta["points"] = [int(i) for i in points]
+    if centre:
+        meta["centred_clips"] = True
     if segments != "whole" or seg_params:
         meta["segment_params"] = seg_params
     # The model's mean is the mean of the aligned shapes (so b_s = 0 is the mean

@@ -32,6 +32,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from facecast.codec.pointsets import model_landmarks
 from facecast.codec.procrustes import align_similarity, apply_pose, invert_pose, normalise_shape
 from facecast.codec.warp import ReferenceFrame, rasterise, sample_frame, triangle_affines
 from facecast.errors import ModelError
@@ -132,7 +133,8 @@ def check_c(model: Model, c: np.ndarray) -> np.ndarray:
 
 
 def check_landmarks(model: Model, landmarks: np.ndarray) -> np.ndarray:
-    lm = np.asarray(landmarks, dtype=np.float64)
+    """The model's points of ``landmarks`` as float64 (p, 2); ModelError if they do not fit."""
+    lm = np.asarray(model_landmarks(model, np.asarray(landmarks)), dtype=np.float64)
     if lm.shape != (model.n_landmarks, 2):
         raise ModelError(f"landmarks: expected ({model.n_landmarks}, 2), got {lm.shape}")
     if not np.all(np.isfinite(lm)):
@@ -151,7 +153,7 @@ def shape_params(model: Model, landmarks: np.ndarray) -> tuple[np.ndarray, np.nd
 
 def appearance_params(model: Model, image: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
     """b_a: the appearance weights of ``image`` sampled at ``landmarks``."""
-    g = sample_frame(model.reference, image, landmarks).ravel()
+    g = sample_frame(model.reference, image, model_landmarks(model, landmarks)).ravel()
     return model.appearance_modes.T @ (g - model.appearance_mean)
 
 

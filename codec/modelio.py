@@ -143,6 +143,7 @@ def load_model(path: str | os.PathLike) -> Model:
     check_finite(a, path, _check)
     poses, refs = check_training(a, meta, path, _check)
     segments = _load_segments(meta, a, p, path)
+    _check_points(meta, p, path)
     ref = reference_of(a, path)
     return Model(
         mean_shape=np.array(a["mean_shape"]),
@@ -161,6 +162,17 @@ def load_model(path: str | os.PathLike) -> Model:
         training_frames=refs,
         segments=segments,
     )
+
+
+def _check_points(meta: dict, p: int, path) -> None:
+    """meta "points" (optional): the corpus landmark indices of a region model's p points."""
+    points = meta.get("points")
+    if points is None:
+        return
+    ok = (isinstance(points, list) and len(points) == p
+          and all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < 10_000 for i in points)
+          and len(set(points)) == p)
+    _check(ok, path, f"meta 'points' must list {p} distinct landmark indices, one per model point")
 
 
 def _load_segments(meta: dict, a: dict, p: int, path) -> tuple:
@@ -268,6 +280,8 @@ def model_info(model: Model) -> dict:
         "reference": meta.get("reference"),
         "segments": meta.get("segments", "whole"),
         "segment_modes": {s.name: s.n_modes for s in model.segments},
+        "points": "all" if meta.get("points") is None else f"{len(meta['points'])} of the corpus's",
+        "centred_clips": bool(meta.get("centred_clips", False)),
         "shape_weight": model.shape_weight,
         "clips": len(meta.get("clips", [])),
         "frames_skipped": meta.get("frames_skipped"),

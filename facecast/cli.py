@@ -64,9 +64,11 @@ def _emit(result: dict, as_json: bool) -> None:
 def cmd_build(args) -> int:
     from facecast.codec.build import build_model
     from facecast.codec.modelio import save_model
+    from facecast.codec.pointsets import point_set
     from facecast.corpus import open_corpus
 
     params = {"enlarge": args.enlarge} if args.enlarge is not None else None
+    points = point_set(args.points)
     corpus = open_corpus(args.corpus, clips=args.clips)
     frames = None
     if args.labels is not None:
@@ -76,7 +78,8 @@ def cmd_build(args) -> int:
                                 reference=args.reference, reference_params=params,
                                 sub_variance=args.sub_variance, pca_method=args.pca,
                                 progress=not args.quiet, frames=frames,
-                                segments=args.segments, segment_params=dict(args.segment_param or []))
+                                segments=args.segments, segment_params=dict(args.segment_param or []),
+                                points=points, centre=args.centre_clips)
     model_id = save_model(model, args.output)
     segments = "".join(f", {s.name} {s.n_modes} modes ({s.n_open} open frames)"
                        for s in model.segments)
@@ -173,6 +176,12 @@ def make_parser() -> argparse.ArgumentParser:
                    help="segment-model plugin: whole (none) | mam (mouth and eyes) | ...")
     p.add_argument("--segment-param", type=_key_value, action="append", default=None,
                    metavar="KEY=VALUE", help="a parameter of the segment model (repeatable)")
+    p.add_argument("--points", default="all",
+                   help="landmarks to model: all (the face) | mouth (nose base and lips, the "
+                        "speech model for synthesis)")
+    p.add_argument("--centre-clips", action="store_true",
+                   help="remove each clip's mean before the PCAs: model the variation inside "
+                        "recordings, not between them (for synthesis)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_build)
 

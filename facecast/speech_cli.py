@@ -95,8 +95,8 @@ def cmd_say(args) -> int:
                   f"as {' '.join(phones)}", file=sys.stderr)
         targets = targets_from_text(args.text, durations, rate=args.rate, pause=args.pause,
                                     spell_unknown=args.spell_unknown, on_fallback=fallback)
-    rest = index.rest[0]                 # the background's clip: its face at rest
-    c, choice = synthesise(index, targets, rest=rest)
+    # The background's clip: its face at rest, moved to a sentence's mean level.
+    c, choice = synthesise(index, targets, base=index.base_for(index.rest[0]))
     pose = np.tile(inv.background_pose, (len(c), 1))
     if args.params:
         write_params(args.params, pose, c, 25, np.arange(len(c)))

@@ -220,3 +220,32 @@ def test_eval_synth_json_has_every_figure_and_skips_inventory_clips(tmp_path, mo
 def synthetic_corpus_width(corpus) -> int:
     from facecast.corpus import iter_video
     return next(iter(iter_video(corpus.clips[0]))).shape[1]
+
+
+def test_eval_synth_of_a_mouth_model_measures_the_mouth_in_the_full_scheme(tmp_path, train_corpus,
+                                                                          synthetic_corpus, capsys):
+    """A region model's rebuilt landmarks are measured at their corpus indices, and its
+    side-by-side video draws the region into a still frame."""
+    from facecast.codec.build import build_model
+    from facecast.codec.pointsets import point_set
+    from facecast.speech.inventory import build_inventory
+
+    model = build_model(train_corpus, points=point_set("mouth"), centre=True, progress=False)[0]
+    align = tmp_path / "align"
+    _even_textgrids(synthetic_corpus, align)
+    m_path, i_path = tmp_path / "m.fcm", tmp_path / "inv.npz"
+    save_model(model, m_path)
+    from facecast.codec.modelio import load_model
+    save_inventory(build_inventory(load_model(m_path), train_corpus, align, cache=None, progress=False),
+                   i_path)
+    video = tmp_path / "sbs.mp4"
+    argv = ["eval", "synth", m_path, i_path, synthetic_corpus.root, "--json", "-q",
+            "--video", video, "--video-clips", 1]
+    assert main([str(a) for a in argv]) == 0
+    result = json.loads(capsys.readouterr().out)
+    for key in ("mouth_nme", "lip_corr", "mouth_psnr_db"):
+        assert np.isfinite(result[key]) and np.isfinite(result["tracked"][key])
+    # The clip's own parameters rebuild its mouth closely; synthesis from other clips less so.
+    assert result["tracked"]["mouth_nme"] < 0.02 and result["tracked"]["mouth_nme"] <= result["mouth_nme"]
+    with av.open(str(video)) as c:
+        assert c.streams.video[0].codec_context.width == 2 * synthetic_corpus_width(synthetic_corpus)

@@ -147,7 +147,7 @@ def test_own_units_and_timings_reproduce_the_recording(overlap):
     for j in range(len(inv.clips)):
         units, targets = own_targets(inv, j)
         c, _pose = inv.clip_frames(j)
-        out = concatenate(index, units, targets, len(c), overlap, rest=index.rest[j])
+        out = concatenate(index, units, targets, len(c), overlap, base=index.level[j])
         assert np.allclose(out, c, atol=1e-9 * np.abs(c).max())
 
 
@@ -161,7 +161,7 @@ def test_selection_finds_the_sentence_own_units_when_all_triphones_exist():
     assert choice.units == units
     assert set(choice.levels) == {"triphone"}
     c, _ = inv.clip_frames(1)
-    out, _choice = synthesise(index, targets, len(c), rest=index.rest[1])
+    out, _choice = synthesise(index, targets, len(c), base=index.level[1])
     assert np.allclose(out, c, atol=1e-9 * np.abs(c).max())
 
 

@@ -112,12 +112,18 @@ def phone_windows(starts: np.ndarray, ends: np.ndarray, times: np.ndarray,
 
 @dataclass(frozen=True)
 class Weights:
-    """Unit-selection cost weights."""
+    """Unit-selection cost weights.
+
+    Duration 1 and join 0.3 were chosen by five-fold cross-validation over the
+    inventory's own clips with the mouth speech model (benchmarks/bench_speech_weights.py:
+    corr 0.775 against 0.754 for the earlier 0.5 / 1.0, +0.021 +- 0.007 paired; a smooth
+    optimum, every join of 0.1-0.3 with duration 1-2 within 0.01 of it).
+    """
 
     same_class: float = 0.6     # context phone differs but looks alike (same viseme class)
     other: float = 1.0          # context phone differs and looks different
-    duration: float = 0.5       # |log(unit duration / target duration)|
-    join: float = 1.0           # jump in c at the join, in units of the c standard deviation
+    duration: float = 1.0       # |log(unit duration / target duration)|
+    join: float = 0.3           # jump in c at the join, in units of the c standard deviation
     substitute: float = 3.0     # the phone itself replaced by one of its viseme class
     candidates: int = 40        # kept per target after the target cost
 
@@ -131,12 +137,25 @@ def context_cost(want: str, have: np.ndarray, w: Weights) -> np.ndarray:
 
 @dataclass
 class UnitIndex:
-    """Per-unit values the selection needs, computed once per inventory."""
+    """Per-unit values the selection needs, computed once per inventory.
+
+    Units are concatenated as offsets from their own clip's mean c (its level), so
+    that what differs between recordings and not with speech (lighting, the head's
+    placement) does not jump at every join. A sentence's level is its mean face;
+    where only its resting face is known (the face before it speaks: ``say``'s
+    background, a held-out clip's leading silence), ``base_for`` adds the mean step
+    from rest to level over the inventory. Measured against offsets from the resting
+    face itself (5-fold over the inventory's clips, mouth model): corr +0.011 and DTW
+    143.0 -> 133.5, because a silence of half a second is a noisier anchor than a
+    whole sentence.
+    """
 
     inv: Inventory
     by_phone: dict
     rest: np.ndarray            # (C, t) each clip's resting face (inventory.clip_rest)
-    offsets: np.ndarray         # (F, t) every frame's c less its clip's rest
+    level: np.ndarray           # (C, t) each clip's mean c
+    rest_to_level: np.ndarray   # (t,) mean of level - rest over the clips
+    offsets: np.ndarray         # (F, t) every frame's c less its clip's level
     c_start: np.ndarray         # offsets at each unit's start time
     c_end: np.ndarray
     c_mid: np.ndarray
@@ -148,7 +167,8 @@ class UnitIndex:
         for p in np.unique(inv.phone):
             by_phone[str(p)] = np.nonzero(inv.phone == p)[0]
         rest = clip_rest(inv)
-        offsets = inv.c - np.repeat(rest, np.diff(inv.clip_start), axis=0)
+        level = np.stack([inv.clip_frames(j)[0].mean(axis=0) for j in range(len(inv.clips))])
+        offsets = inv.c - np.repeat(level, np.diff(inv.clip_start), axis=0)
         rows = inv.clip_start[inv.clip]
         n = inv.clip_start[inv.clip + 1] - rows
 
@@ -160,8 +180,12 @@ class UnitIndex:
             return (1 - f) * offsets[rows + k] + f * offsets[rows + k1]
 
         scale = float(np.sqrt(offsets.var(axis=0).sum()))
-        return cls(inv, by_phone, rest, offsets, at(inv.start), at(inv.end),
-                   at(0.5 * (inv.start + inv.end)), scale)
+        return cls(inv, by_phone, rest, level, (level - rest).mean(axis=0), offsets,
+                   at(inv.start), at(inv.end), at(0.5 * (inv.start + inv.end)), scale)
+
+    def base_for(self, rest: np.ndarray) -> np.ndarray:
+        """A sentence's expected level (mean c) from its resting face."""
+        return np.asarray(rest, dtype=np.float64) + self.rest_to_level
 
     def clip_offsets(self, j: int) -> np.ndarray:
         return self.offsets[self.inv.clip_start[j]:self.inv.clip_start[j + 1]]
@@ -242,7 +266,7 @@ def select_units(index: UnitIndex, targets: list[Interval], w: Weights = Weights
 
 def unit_trajectory(index: UnitIndex, u: int, targets: list[Interval], i: int,
                     times: np.ndarray) -> np.ndarray:
-    """Unit u's c (as an offset from its clip's rest) resampled onto target i's triphone."""
+    """Unit u's c (as an offset from its clip's level) resampled onto target i's triphone."""
     inv = index.inv
     same_prev = u > 0 and inv.clip[u - 1] == inv.clip[u]
     same_next = u + 1 < inv.n_units and inv.clip[u + 1] == inv.clip[u]
@@ -262,10 +286,11 @@ def unit_trajectory(index: UnitIndex, u: int, targets: list[Interval], i: int,
 
 
 def concatenate(index: UnitIndex, units: list[int], targets: list[Interval], n_frames: int,
-                overlap: float = 1.0, rest: np.ndarray | None = None) -> np.ndarray:
+                overlap: float = 1.0, base: np.ndarray | None = None) -> np.ndarray:
     """(n_frames, t) c at frame times k / fps: windowed units, overlapped and added.
 
-    The result is an offset from a resting face; ``rest`` (a c vector) is added when given.
+    The result is an offset from the sentence's level; ``base`` (that level, a c
+    vector: ``UnitIndex.base_for`` of a resting face) is added when given.
     """
     inv = index.inv
     times = np.arange(n_frames) / inv.fps
@@ -277,11 +302,11 @@ def concatenate(index: UnitIndex, units: list[int], targets: list[Interval], n_f
         active = win[i] > 0
         if np.any(active):
             out[active] += win[i][active, None] * unit_trajectory(index, u, targets, i, times[active])
-    return out if rest is None else out + np.asarray(rest, dtype=np.float64)[None, :]
+    return out if base is None else out + np.asarray(base, dtype=np.float64)[None, :]
 
 
 def phone_mean_trajectory(index: UnitIndex, targets: list[Interval], n_frames: int,
-                          rest: np.ndarray | None = None) -> np.ndarray:
+                          base: np.ndarray | None = None) -> np.ndarray:
     """Baseline: each phone's mean c at its centre, at the target phone centres, joined by a cubic spline."""
     inv = index.inv
     knots_t, knots_c = [], []
@@ -297,16 +322,16 @@ def phone_mean_trajectory(index: UnitIndex, targets: list[Interval], n_frames: i
         knots_c.append(index.c_mid[units].mean(axis=0))
     times = np.arange(n_frames) / inv.fps
     out = bspline_resample(np.array(knots_t), np.array(knots_c), times)
-    return out if rest is None else out + np.asarray(rest, dtype=np.float64)[None, :]
+    return out if base is None else out + np.asarray(base, dtype=np.float64)[None, :]
 
 
 def synthesise(index: UnitIndex, targets: list[Interval], n_frames: int | None = None,
                overlap: float = 1.0, weights: Weights = Weights(), use_context: bool = True,
-               rest: np.ndarray | None = None):
-    """(c (n_frames, t), Choice) for the timed phones ``targets``, offsets from ``rest``."""
+               base: np.ndarray | None = None):
+    """(c (n_frames, t), Choice) for the timed phones ``targets``, offsets from ``base``."""
     if not targets:
         raise SynthesisError("no phones to synthesise")
     if n_frames is None:
         n_frames = int(np.ceil(targets[-1].end * index.inv.fps))
     choice = select_units(index, targets, weights, use_context=use_context)
-    return concatenate(index, choice.units, targets, n_frames, overlap, rest), choice
+    return concatenate(index, choice.units, targets, n_frames, overlap, base), choice

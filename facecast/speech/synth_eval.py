@@ -3,9 +3,10 @@
 For every clip of the corpus that the inventory was not built from: its phones
 and timings from its TextGrid, synthesis from the inventory, and comparison
 with the clip's own parameters (its corpus landmarks projected into the model,
-the stand-in for tracking). The synthesised c is an offset from a resting face
-(synth.concatenate); the clip's own resting face (the mean c over its leading
-silence, inventory.resting_face) is added, and the face is rendered at the
+the stand-in for tracking). The synthesised c is an offset from a sentence's
+level (synth.concatenate); the level is estimated from what a synthesiser may
+know of the clip, its resting face (the mean c over its leading silence,
+inventory.resting_face; ``recorded_base``), and the face is rendered at the
 clip's own poses, since head motion is not synthesised from phones.
 
 Measures (each method, pooled over clips):
@@ -24,6 +25,9 @@ Measures (each method, pooled over clips):
   face's landmarks against the corpus landmarks, averaged; then over clips. A
   speech measure that does not depend on how the model orders its components.
 - psnr_db, mouth_psnr_db: rendered face against the real frames (evaluate.ErrorPool).
+  A region model (``facecast build --points mouth``) draws only its region into the
+  real frame, so its psnr_db keeps the real upper face and does not compare with a
+  whole-face model's; mouth_psnr_db does.
 Baselines: hard_concatenation (the same units, no overlap: each unit alone
 inside its own phone), context_free (each phone's unit chosen by duration
 alone, with no context target cost and no join cost: monophone units,
@@ -44,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from facecast.codec.model import Model
+from facecast.codec.pointsets import full_scheme, model_points
 from facecast.corpus import Corpus, iter_video, read_landmarks
 from facecast.errors import CorpusError
 from facecast.evaluate import ErrorPool
@@ -68,13 +73,20 @@ def speech_basis(index: UnitIndex, k: int = N_COMPONENTS) -> np.ndarray:
         v = inv.valid[inv.clip_start[j]:inv.clip_start[j + 1]]
         rows.append(c[v] - c[v].mean(axis=0))
     x = np.concatenate(rows)
+    k = min(k, x.shape[1])                 # a model with fewer modes than k
     _u, _s, vt = np.linalg.svd(x, full_matrices=False)
     basis = vt[:k].T
     # Fix the sign so that each axis's largest coefficient is positive (reproducible output).
     return basis * np.sign(basis[np.abs(basis).argmax(axis=0), np.arange(k)])
 
 
-def trajectories(index: UnitIndex, targets, n_frames: int, rest: np.ndarray,
+def recorded_base(index: UnitIndex, c: np.ndarray, targets) -> np.ndarray:
+    """The level to synthesise a recorded sentence at, from what a synthesiser may know
+    of it: its face before it speaks (the mean c over its leading silence)."""
+    return index.base_for(resting_face(c, targets[0].label, targets[0].end, index.inv.fps))
+
+
+def trajectories(index: UnitIndex, targets, n_frames: int, base: np.ndarray,
                  weights: Weights = Weights()) -> tuple[dict[str, np.ndarray], list[str]]:
     """c of every method for one sentence, and the match levels of the synthesis's units."""
     choice = select_units(index, targets, weights)
@@ -83,10 +95,10 @@ def trajectories(index: UnitIndex, targets, n_frames: int, rest: np.ndarray,
     # run brings its recorded contexts with it.
     free = select_units(index, targets, weights, use_context=False, use_join=False)
     return {
-        "synthesis": concatenate(index, choice.units, targets, n_frames, 1.0, rest),
-        "hard_concatenation": concatenate(index, choice.units, targets, n_frames, 0.0, rest),
-        "context_free": concatenate(index, free.units, targets, n_frames, 1.0, rest),
-        "phone_mean": phone_mean_trajectory(index, targets, n_frames, rest),
+        "synthesis": concatenate(index, choice.units, targets, n_frames, 1.0, base),
+        "hard_concatenation": concatenate(index, choice.units, targets, n_frames, 0.0, base),
+        "context_free": concatenate(index, free.units, targets, n_frames, 1.0, base),
+        "phone_mean": phone_mean_trajectory(index, targets, n_frames, base),
     }, choice.levels
 
 
@@ -115,14 +127,15 @@ class _Scores:
         self._lm_pred, self._lm_true = [], []
 
     def add(self, syn, real, basis, valid):
+        k = min(N_COMPONENTS, syn.shape[1])
         a, b = syn[valid], real[valid]
-        self.corr.append(np.mean([pearson(a[:, j], b[:, j]) for j in range(N_COMPONENTS)]))
+        self.corr.append(np.mean([pearson(a[:, j], b[:, j]) for j in range(k)]))
         sa, sb = a @ basis, b @ basis
-        self.corr_s.append(np.mean([pearson(sa[:, j], sb[:, j]) for j in range(N_COMPONENTS)]))
-        self.sq += float(((a[:, :N_COMPONENTS] - b[:, :N_COMPONENTS]) ** 2).sum())
+        self.corr_s.append(np.mean([pearson(sa[:, j], sb[:, j]) for j in range(k)]))
+        self.sq += float(((a[:, :k] - b[:, :k]) ** 2).sum())
         self.sq_s += float(((sa - sb) ** 2).sum())
-        self.n += a.shape[0] * N_COMPONENTS
-        self.dtw.append(dtw_cost(a[:, :N_COMPONENTS], b[:, :N_COMPONENTS]))
+        self.n += a.shape[0] * k
+        self.dtw.append(dtw_cost(a[:, :k], b[:, :k]))
         self.dtw_s.append(dtw_cost(sa, sb))
 
     def result(self) -> dict:
@@ -197,8 +210,7 @@ def eval_synth(model: Model, inv: Inventory, corpus: Corpus, align_dir: str | Pa
             ctx = (labels[i - 1] if i else EDGE, p, labels[i + 1] if i + 1 < len(labels) else EDGE)
             covered += ctx in known
             total += 1
-        rest = resting_face(tr.c, labels[0], targets[0].end, inv.fps)
-        outs, lv = trajectories(index, targets, n, rest, weights)
+        outs, lv = trajectories(index, targets, n, recorded_base(index, tr.c, targets), weights)
         levels.update(lv)
         for m, c in outs.items():
             scores[m].add(c, tr.c, basis, tr.valid)
@@ -213,9 +225,9 @@ def eval_synth(model: Model, inv: Inventory, corpus: Corpus, align_dir: str | Pa
                 true = lms[k].astype(np.float64)
                 for m, c in outs.items():
                     scores[m].pool.add(frame, renderer.render(tr.pose[k], c[k], frame), lms[k])
-                    scores[m].add_landmarks(renderer.landmarks(tr.pose[k], c[k]), true)
+                    scores[m].add_landmarks(full_scheme(model, renderer.landmarks(tr.pose[k], c[k])), true)
                 reference.pool.add(frame, renderer.render(tr.pose[k], tr.c[k], frame), lms[k])
-                reference.add_landmarks(renderer.landmarks(tr.pose[k], tr.c[k]), true)
+                reference.add_landmarks(full_scheme(model, renderer.landmarks(tr.pose[k], tr.c[k])), true)
             for sc in list(scores.values()) + [reference]:
                 sc.end_clip()
     result = {"sentences": len(corpus.clips), "inventory_clips": len(inv.clips),
@@ -236,8 +248,11 @@ def side_by_side(model: Model, corpus: Corpus, kept: dict, path: str | Path, n_c
                  method: str = "synthesis") -> str:
     """Write real | synthesised for the first ``n_clips`` evaluated clips, their real audio muxed.
 
-    The synthesised face is rendered at the real head pose into the real frame, so
-    only the face's parameters differ between the halves.
+    A whole-face model's synthesised face is rendered at the real head pose into the
+    real frame, so only the face's parameters differ between the halves. A region
+    model (``--points mouth``) covers only part of the face, and the real frame's
+    jaw moves in time with the real speech; so its region is drawn into the clip's
+    first frame, held still at that frame's pose, and only the synthesis moves.
     """
     import cv2
 
@@ -251,10 +266,15 @@ def side_by_side(model: Model, corpus: Corpus, kept: dict, path: str | Path, n_c
         _targets, _real, pose, outs = kept[name]
         c = outs[method]
         n = 0
+        still = None
         for k, frame in enumerate(iter_video(clip)):
             if k >= len(c):
                 break
-            synth = renderer.render(pose[k], c[k], frame)
+            if model_points(model) is None:
+                synth = renderer.render(pose[k], c[k], frame)
+            else:
+                still = (frame, pose[k]) if still is None else still
+                synth = renderer.render(still[1], c[k], still[0])
             pair = np.hstack([frame, synth])
             for text, x in (("real", 6), ("synthesised", frame.shape[1] + 6)):
                 cv2.putText(pair, text, (x, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,

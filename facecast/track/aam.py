@@ -129,6 +129,10 @@ class FittingModel:
             raise ModelError("tracking: the model's segments own the mouth, so its whole-face "
                              "appearance holds it at the mean; track with a whole-face model "
                              "(--segments whole) of the same talker")
+        if model.meta.get("points") is not None:
+            raise ModelError("tracking: the model covers only some landmarks (built with --points); "
+                             "the tracker starts from and returns a whole face: track with a "
+                             "whole-face model of the same talker")
         self.model = model
         self.prior_weight = float(prior_weight)
         ref = model.reference
