@@ -114,6 +114,19 @@ def test_closure_check_known_answer():
     assert closure_hits([Interval(0.2, 8 / 25, "M")], words, lms) == [False]
 
 
+def test_closure_check_ignores_the_resting_mouth_beside_the_word():
+    """Lips closed at rest in the silence right after a word are not its closure."""
+    lms = np.zeros((40, 68, 2))
+    gap = np.full(40, 6.0)
+    gap[10] = 1.0                     # the /p/ of a word over frames 10-24
+    gap[25:] = 0.5                    # then silence, the mouth at rest
+    lms[:, 66, 1] = gap
+    words = [Word(10 / 25, 25 / 25, "pea")]
+    phones = [Interval(10 / 25, 12 / 25, "P")]
+    assert closure_hits(phones, words, lms) == [True]
+    assert closure_hits(phones, words, lms, grow_frames=2) == [False]
+
+
 @pytest.mark.corpus
 @pytest.mark.skipif(not (GRID / "video").is_dir(), reason=f"{GRID} not present")
 def test_grid_alignment_writes_textgrids_inside_the_word_boundaries(tmp_path):

@@ -1,12 +1,18 @@
 """Checking a phone segmentation against the video: do the lips close inside /p b m/?
 
 For every bilabial phone of a clip, the search window is the word it belongs to
-(from the corpus word alignment, so every segmentation is judged on the same
-frames) grown by two frames each side; the frame in that window where the inner
-lips are nearest (iBUG points 62 and 66, 0-based) is the closure. The phone
-passes when that frame's time lies inside the aligned phone, give or take one
-frame (frame k is at time k / fps). Frames without landmarks are never chosen.
-Each of GRID's words holds at most one bilabial, so the closure is unambiguous.
+(its frames k with k / fps inside the corpus word alignment, so every segmentation
+is judged on the same frames); the frame in that window where the inner lips are
+nearest (iBUG points 62 and 66, 0-based) is the closure. The phone passes when
+that frame's time lies inside the aligned phone, give or take one frame. Frames
+without landmarks are never chosen. Each of GRID's words holds at most one
+bilabial, so the closure is unambiguous.
+
+The window stays inside the word: at a sentence's edges the lips rest closed in
+the silence beside it, and a window grown into that silence by two frames (as
+this check first did) finds the resting mouth instead; every sentence-final
+"please" failed so (GRID, HMM: 75.2 % of 266 bilabials pass, 53.0 % with the
+growth).
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ def lip_gap(landmarks: np.ndarray) -> np.ndarray:
 
 def closure_hits(phones: list[Interval], words: list[Word], landmarks: np.ndarray,
                  fps: float = 25.0, tolerance_frames: float = 1.0,
-                 grow_frames: int = 2) -> list[bool]:
+                 grow_frames: int = 0) -> list[bool]:
     """One bool per bilabial phone in ``phones``: did the lips close inside it?"""
     gap = lip_gap(np.asarray(landmarks, dtype=np.float64))
     n = len(gap)
@@ -39,8 +45,9 @@ def closure_hits(phones: list[Interval], words: list[Word], landmarks: np.ndarra
         word = next((w for w in words if w.start <= mid < w.end), None)
         if word is None:
             continue
-        a = max(int(np.floor(word.start * fps)) - grow_frames, 0)
-        b = min(int(np.ceil(word.end * fps)) + grow_frames, n - 1)
+        # the word's frames, k / fps in [start, end), grown by grow_frames each side
+        a = max(int(np.ceil(word.start * fps - 1e-6)) - grow_frames, 0)
+        b = min(int(np.ceil(word.end * fps - 1e-6)) - 1 + grow_frames, n - 1)
         window = gap[a:b + 1]
         if not np.any(np.isfinite(window)):
             continue
