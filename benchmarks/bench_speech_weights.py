@@ -1,13 +1,16 @@
 """Unit-selection weights, chosen on the inventory's own clips (never on held-out ones).
 
-Five-fold cross-validation over the inventory's clips: clip j is synthesised (from
-its own timings) out of an inventory of the clips in the other folds (j mod 5), so
-every inventory clip is validated once, 100 sentences for GRID's 100. Prints one
-JSON line per setting (corr / dtw on c and on the speech components, pooled over
-the folds; paired per-sentence differences from the defaults) and a summary;
-writes out/bench/speech_weights.json.
+Cross-validation over the inventory's clips: each clip is synthesised (from its own
+timings) out of an inventory of the clips in the other folds, so every inventory clip
+is validated once, 100 sentences for GRID's 100. `--folds five`: clip j in fold
+j mod 5. `--folds first-word`: one fold per first word of the sentence (GRID's
+command: "bin", "lay" in the by-name inventory), so each fold's sentences start with
+a word its inventory has never seen, as the by-name held-out "place" and "set"
+sentences do. Prints one JSON line per setting (corr / dtw on c and on the speech
+components, pooled over the folds; paired per-sentence differences from the
+defaults) and a summary; writes out/bench/speech_weights-<folds>.json.
 
-    python benchmarks/bench_speech_weights.py [--model M] [--inventory I]
+    python benchmarks/bench_speech_weights.py [--model M] [--inventory I] [--folds five|first-word]
 
 Defaults: the mouth speech model and its inventory (README, issue 7):
     facecast build CORPUS -o out/bench/speech/mouth-centred-by-name.fcm --clips 100 --points mouth --centre-clips
@@ -35,7 +38,15 @@ from facecast.speech.textgrid import read_phones  # noqa: E402
 from facecast.speech.tracks import corpus_tracks  # noqa: E402
 
 
-FOLDS = 5
+def fold_of(inv, scheme: str) -> list:
+    """A fold label per inventory clip."""
+    if scheme == "five":
+        return [j % 5 for j in range(len(inv.clips))]
+    first = []
+    for j in range(len(inv.clips)):
+        words = [str(w) for w in inv.word[inv.clip == j] if str(w) not in ("", "sil")]
+        first.append(words[0] if words else "")
+    return first
 
 
 def run(folds, tracks, align, weights) -> tuple[dict, dict]:
@@ -62,34 +73,37 @@ def main() -> None:
     ap.add_argument("--model", default=str(ROOT / "out/bench/speech/mouth-centred-by-name.fcm"))
     ap.add_argument("--inventory", default=str(ROOT / "out/speech/inventory-by-name.npz"))
     ap.add_argument("--corpus", default=str(CORPUS))
+    ap.add_argument("--folds", choices=["five", "first-word"], default="five")
     args = ap.parse_args()
     model = load_model(args.model)
     inv = load_inventory(args.inventory)
     corpus = open_corpus(args.corpus)
     tracks = corpus_tracks(model, Corpus(corpus.root, tuple(corpus.clip(n) for n in inv.clips)),
                            ROOT / "out/speech/cache", progress=False)
+    labels = fold_of(inv, args.folds)
     folds = []
-    for f in range(FOLDS):
-        index = UnitIndex.of(subset(inv, [j for j in range(len(inv.clips)) if j % FOLDS != f]))
-        folds.append((index, speech_basis(index), inv.clips[f::FOLDS].tolist()))
+    for f in sorted(set(labels)):
+        index = UnitIndex.of(subset(inv, [j for j, g in enumerate(labels) if g != f]))
+        folds.append((index, speech_basis(index), [str(inv.clips[j]) for j, g in enumerate(labels) if g == f]))
     _, default = run(folds, tracks, inv.meta["align"], Weights())
     rows = []
-    grid = itertools.product([0.5, 1.0, 2.0], [0.5, 1.0, 2.0], [0.1, 0.3, 1.0])
-    for ctx, dur, join in grid:
-        w = Weights(same_class=0.6 * ctx, other=ctx, duration=dur, join=join)
+    grid = itertools.product([0.5, 1.0, 2.0], [0.5, 1.0, 2.0], [0.1, 0.3, 1.0], [0.0, 1.0])
+    for ctx, dur, join, expected in grid:
+        w = Weights(same_class=0.6 * ctx, other=ctx, duration=dur, join=join, expected=expected)
         r, per = run(folds, tracks, inv.meta["align"], w)
-        row = {"context": ctx, "duration": dur, "join": join,
+        row = {"context": ctx, "duration": dur, "join": join, "expected": expected,
                **{f"{m}_{k}": r[m][k] for m in r for k in ("corr", "corr_speech", "dtw", "dtw_speech")},
                "synthesis_minus_default_corr": paired(per["corr"], default["corr"]),
                "synthesis_minus_default_dtw": paired(per["dtw"], default["dtw"])}
         rows.append(row)
         print(json.dumps(row), flush=True)
     best = max(rows, key=lambda r: r["synthesis_corr"])
-    summary = {"folds": FOLDS, "validation_clips": len(inv.clips), "defaults": Weights().__dict__,
-               "best_by_corr": best}
+    summary = {"folds": args.folds, "n_folds": len(folds), "validation_clips": len(inv.clips),
+               "defaults": Weights().__dict__, "default_corr": round(float(default["corr"].mean()), 4),
+               "default_dtw": round(float(default["dtw"].mean()), 2), "best_by_corr": best}
     print(json.dumps(summary))
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "speech_weights.json").write_text(json.dumps({"rows": rows, **summary}, indent=1))
+    (OUT / f"speech_weights-{args.folds}.json").write_text(json.dumps({"rows": rows, **summary}, indent=1))
 
 
 if __name__ == "__main__":

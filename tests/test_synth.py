@@ -9,8 +9,8 @@ from hypothesis import strategies as st
 
 from facecast.speech.inventory import EDGE, Inventory
 from facecast.speech.lexicon import SILENCE
-from facecast.speech.synth import (SynthesisError, UnitIndex, bspline_resample, concatenate,
-                                   phone_windows, piecewise_warp, select_units, synthesise)
+from facecast.speech.synth import (SynthesisError, UnitIndex, Weights, bspline_resample, concatenate,
+                                   phone_windows, piecewise_warp, select_units, synthesise, viseme)
 from facecast.speech.textgrid import Interval
 
 FPS = 25.0
@@ -175,3 +175,35 @@ def test_selection_backs_off_for_missing_contexts_and_phones():
     assert inv.phone[choice.units[1]] == "B" and choice.levels[1] == "substitute"
     with pytest.raises(SynthesisError, match="ZZ"):
         select_units(index, [Interval(0, 0.1, "ZZ")])
+
+
+def test_expected_face_is_the_mean_over_contexts_of_the_same_viseme_classes():
+    inv = make_inventory(seed=4, n_clips=6)
+    index = UnitIndex.of(inv)
+    u = int(np.nonzero(inv.phone != SILENCE)[0][3])
+    phone, left, right = str(inv.phone[u]), str(inv.left[u]), str(inv.right[u])
+    same = [k for k in range(inv.n_units) if inv.phone[k] == phone
+            and viseme(str(inv.left[k])) == viseme(left) and viseme(str(inv.right[k])) == viseme(right)]
+    assert u in same
+    assert np.allclose(index.expected_mid(phone, left, right), index.c_mid[same].mean(axis=0))
+    # no unit in those contexts: the phone's mean; a phone the inventory lacks: None
+    assert np.allclose(index.expected_mid(phone, "ZZ", "ZZ"), index.c_mid[index.by_phone[phone]].mean(axis=0))
+    assert index.expected_mid("ZH", left, right) is None
+
+
+def test_the_expected_face_breaks_a_tie_of_contexts():
+    """Two units of a phone, neither in the wanted context: the one nearer the phone's
+    expected face is chosen once that cost counts, whichever the rest prefers."""
+    inv = make_inventory(seed=5, n_clips=6)
+    index = UnitIndex.of(inv)
+    phone = "UW"
+    targets = [Interval(0.0, 0.1, SILENCE), Interval(0.1, 0.25, phone), Interval(0.25, 0.35, SILENCE)]
+    expected = index.expected_mid(phone, SILENCE, SILENCE)
+    dist = np.linalg.norm(index.c_mid[index.by_phone[phone]] - expected, axis=1)
+    nearest = int(index.by_phone[phone][np.argmin(dist)])
+    assert select_units(index, targets, Weights(expected=100.0)).units[1] == nearest
+    # context-free selection ignores it (it is context information)
+    free = select_units(index, targets, Weights(expected=100.0, duration=100.0), use_context=False,
+                        use_join=False).units[1]
+    durs = np.abs(np.log(inv.duration[index.by_phone[phone]] / 0.15))
+    assert free == int(index.by_phone[phone][np.argmin(durs)])

@@ -117,21 +117,29 @@ class Weights:
     Duration 1 and join 0.3 were chosen by five-fold cross-validation over the
     inventory's own clips with the mouth speech model (benchmarks/bench_speech_weights.py:
     corr 0.775 against 0.754 for the earlier 0.5 / 1.0, +0.021 +- 0.007 paired; a smooth
-    optimum, every join of 0.1-0.3 with duration 1-2 within 0.01 of it).
+    optimum, every join of 0.1-0.3 with duration 1-2 within 0.01 of it). ``expected``
+    (``UnitIndex.expected_mid``) adds +0.012 there, and +0.029 where whole command
+    words are missing from the inventory (the by-command folds).
     """
 
     same_class: float = 0.6     # context phone differs but looks alike (same viseme class)
     other: float = 1.0          # context phone differs and looks different
     duration: float = 1.0       # |log(unit duration / target duration)|
+    expected: float = 1.0       # distance of the unit's mid-phone c from the expected face
     join: float = 0.3           # jump in c at the join, in units of the c standard deviation
     substitute: float = 3.0     # the phone itself replaced by one of its viseme class
     candidates: int = 40        # kept per target after the target cost
 
 
+def viseme(phone: str) -> str:
+    """The viseme class of a phone (the phone itself, or the edge, when it has none)."""
+    return VISEME_OF.get(phone, phone)
+
+
 def context_cost(want: str, have: np.ndarray, w: Weights) -> np.ndarray:
     same = have == want
-    cls = VISEME_OF.get(want, want)
-    alike = np.array([VISEME_OF.get(h, h) == cls for h in have]) if len(have) else np.zeros(0, bool)
+    cls = viseme(want)
+    alike = np.array([viseme(h) == cls for h in have]) if len(have) else np.zeros(0, bool)
     return np.where(same, 0.0, np.where(alike, w.same_class, w.other))
 
 
@@ -160,6 +168,8 @@ class UnitIndex:
     c_end: np.ndarray
     c_mid: np.ndarray
     scale: float                # sqrt of the total variance of the offsets
+    context_mean: dict          # (phone, viseme class left, right) -> mean c_mid of its units
+    phone_mean: dict            # phone -> mean c_mid of its units
 
     @classmethod
     def of(cls, inv: Inventory) -> "UnitIndex":
@@ -180,8 +190,28 @@ class UnitIndex:
             return (1 - f) * offsets[rows + k] + f * offsets[rows + k1]
 
         scale = float(np.sqrt(offsets.var(axis=0).sum()))
+        c_mid = at(0.5 * (inv.start + inv.end))
+        groups: dict = {}
+        for u in range(inv.n_units):
+            key = (str(inv.phone[u]), viseme(str(inv.left[u])), viseme(str(inv.right[u])))
+            groups.setdefault(key, []).append(u)
+        context_mean = {k: c_mid[v].mean(axis=0) for k, v in groups.items()}
+        phone_mean = {p: c_mid[u].mean(axis=0) for p, u in by_phone.items()}
         return cls(inv, by_phone, rest, level, (level - rest).mean(axis=0), offsets,
-                   at(inv.start), at(inv.end), at(0.5 * (inv.start + inv.end)), scale)
+                   at(inv.start), at(inv.end), c_mid, scale, context_mean, phone_mean)
+
+    def expected_mid(self, phone: str, left: str, right: str) -> np.ndarray | None:
+        """The face expected at the middle of ``phone`` between ``left`` and ``right``: the
+        mean over the inventory's units of that phone whose neighbours are in the same
+        viseme classes (else over all its units; None for a phone it lacks).
+
+        A target for choosing among units whose own contexts differ from the wanted
+        one, which is most of them where a triphone is missing: the unit that looks as
+        the phone looks in such contexts, rather than whichever the join cost prefers
+        (the idea of Arslan and Talkin's visual similarity of contexts, cited by the
+        design paper for its missing triphones)."""
+        mean = self.context_mean.get((phone, viseme(left), viseme(right)))
+        return self.phone_mean.get(phone) if mean is None else mean
 
     def base_for(self, rest: np.ndarray) -> np.ndarray:
         """A sentence's expected level (mean c) from its resting face."""
@@ -231,6 +261,10 @@ def select_units(index: UnitIndex, targets: list[Interval], w: Weights = Weights
         cost = extra + w.duration * np.abs(np.log(inv.duration[units] / dur))
         if use_context:
             cost = cost + context_cost(left, inv.left[units], w) + context_cost(right, inv.right[units], w)
+            expected = index.expected_mid(t.label, left, right)
+            if expected is None:               # a substituted phone: the mean of its stand-ins
+                expected = index.c_mid[units].mean(axis=0)
+            cost = cost + w.expected * np.linalg.norm(index.c_mid[units] - expected, axis=1) / index.scale
         keep = np.argsort(cost, kind="stable")[:w.candidates]
         cands.append(units[keep])
         tcosts.append(cost[keep])
