@@ -119,7 +119,7 @@ class Weights:
     corr 0.775 against 0.754 for the earlier 0.5 / 1.0, +0.021 +- 0.007 paired; a smooth
     optimum, every join of 0.1-0.3 with duration 1-2 within 0.01 of it). ``expected``
     (``UnitIndex.expected_mid``) adds +0.012 there, and +0.029 where whole command
-    words are missing from the inventory (the by-command folds).
+    words are missing from the inventory (``--folds first-word``).
     """
 
     same_class: float = 0.6     # context phone differs but looks alike (same viseme class)
