@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 
@@ -51,10 +52,23 @@ def number_in(lo: float, hi: float, what: str, kind: type = float, above_lo: boo
 _fraction = number_in(0, 1, "a number", above_lo=True)
 
 
+def json_safe(value):
+    """``value`` with every non-finite float replaced by None: JSON has no Infinity or NaN
+    (RFC 8259). A region no rendering touched, such as the eyes of a ``--points mouth``
+    model, has zero error and so no PSNR."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
 def _emit(result: dict, as_json: bool) -> None:
     """Print ``result`` as one JSON object, or as aligned ``key: value`` lines."""
     if as_json:
-        print(json.dumps(result))
+        print(json.dumps(json_safe(result), allow_nan=False))
         return
     width = max(len(k) for k in result)
     for key, value in result.items():

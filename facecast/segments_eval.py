@@ -456,8 +456,7 @@ def add_eval(esub) -> None:
 
 
 def cmd_eval_segments(args) -> int:
-    import json
-
+    from facecast.cli import _emit
     from facecast.codec.modelio import load_model
     from facecast.corpus import open_corpus
 
@@ -476,7 +475,7 @@ def cmd_eval_segments(args) -> int:
                                frame_step=args.frame_step, importance=args.importance)
     result["summary"] = summary_rows(result)
     if args.json:
-        print(json.dumps(result))
+        _emit(result, True)
     else:
         for row in result["summary"]:
             print(f"{row['comparison']:>28}: face {row['psnr_db_whole']:.2f} -> {row['psnr_db_mam']:.2f}, "

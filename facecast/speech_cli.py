@@ -132,7 +132,7 @@ def cmd_eval_synth(args) -> int:
     if args.video:
         result["video"] = side_by_side(model, corpus, keep, args.video, args.video_clips)
     if args.json:
-        print(json.dumps(result))
+        _emit(result, True)
     else:
         _emit({k: (json.dumps(v) if isinstance(v, dict) else v) for k, v in result.items()}, False)
     return 0

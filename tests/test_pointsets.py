@@ -117,3 +117,15 @@ def test_build_cli_writes_a_centred_mouth_model(tmp_path, synthetic_root, capsys
     assert "--points: unknown point set 'lips'" in capsys.readouterr().err
     assert not (tmp_path / "x.fcm").exists()
     assert len(read_landmarks(next(iter(sorted((synthetic_root / "landmarks").iterdir()))))[0]) == 68
+
+
+def test_eval_codec_of_a_mouth_model_is_valid_json(tmp_path, mouth_model, synthetic_root, capsys):
+    """The eyes are outside a mouth model: no error there, so no PSNR (null, not Infinity)."""
+    import json
+
+    path = tmp_path / "mouth.fcm"
+    save_model(mouth_model, path)
+    assert main(["eval", "codec", str(path), str(synthetic_root), "--kbps", "2", "--clips", "1",
+                 "--json"]) == 0
+    result = json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(f"not JSON: {c}"))
+    assert result["eyes_psnr_db"] is None and result["mouth_psnr_db"] > 20
