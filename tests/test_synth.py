@@ -207,3 +207,24 @@ def test_the_expected_face_breaks_a_tie_of_contexts():
                         use_join=False).units[1]
     durs = np.abs(np.log(inv.duration[index.by_phone[phone]] / 0.15))
     assert free == int(index.by_phone[phone][np.argmin(durs)])
+
+
+def test_phone_mean_baseline_meets_its_knots_and_never_overshoots():
+    """Each phone's mean at its centre, joined without leaving the range of the knots
+    (an interpolating cubic across a long silence overshot by several times that range)."""
+    from facecast.speech.synth import phone_mean_trajectory
+
+    inv = make_inventory(seed=2, n_clips=4)
+    index = UnitIndex.of(inv)
+    targets = [Interval(0.0, 1.2, SILENCE), Interval(1.2, 1.28, "B"), Interval(1.28, 1.36, "UW"),
+               Interval(1.36, 1.44, "T"), Interval(1.44, 2.8, SILENCE)]
+    n = 70
+    out = phone_mean_trajectory(index, targets, n)
+    knots = np.array([index.c_mid[index.by_phone[t.label]].mean(axis=0) for t in targets])
+    assert (out.min(axis=0) >= knots.min(axis=0) - 1e-9).all()
+    assert (out.max(axis=0) <= knots.max(axis=0) + 1e-9).all()
+    for t, k in zip(targets, knots):
+        frame = 0.5 * (t.start + t.end) * FPS       # every centre here falls on a frame
+        assert np.isclose(frame, round(frame)) and np.allclose(out[round(frame)], k)
+    base = np.arange(inv.c.shape[1], dtype=float)
+    assert np.allclose(phone_mean_trajectory(index, targets, n, base), out + base)

@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import make_interp_spline
+from scipy.interpolate import PchipInterpolator, make_interp_spline
 
 from facecast.errors import FacecastError
 from facecast.speech.inventory import EDGE, Inventory, clip_rest
@@ -341,7 +341,13 @@ def concatenate(index: UnitIndex, units: list[int], targets: list[Interval], n_f
 
 def phone_mean_trajectory(index: UnitIndex, targets: list[Interval], n_frames: int,
                           base: np.ndarray | None = None) -> np.ndarray:
-    """Baseline: each phone's mean c at its centre, at the target phone centres, joined by a cubic spline."""
+    """Baseline: each phone's mean c at its centre, at the target phone centres, joined by a
+    shape-preserving cubic spline (PCHIP; held at the end values outside the centres).
+
+    Not the interpolating cubic of ``bspline_resample``: through knots a whole silence
+    apart it overshot by up to three times the range of c (GRID, mouth model), which
+    made the baseline a strawman (interleaved held-out corr 0.311, DTW 294.8; with PCHIP
+    0.619 and 161.4)."""
     inv = index.inv
     knots_t, knots_c = [], []
     for t in targets:
@@ -355,7 +361,13 @@ def phone_mean_trajectory(index: UnitIndex, targets: list[Interval], n_frames: i
         knots_t.append(0.5 * (t.start + t.end))
         knots_c.append(index.c_mid[units].mean(axis=0))
     times = np.arange(n_frames) / inv.fps
-    out = bspline_resample(np.array(knots_t), np.array(knots_c), times)
+    knots_t, knots_c = np.array(knots_t), np.array(knots_c)
+    keep = np.concatenate([[True], np.diff(knots_t) > 0])   # zero-length phones share a centre
+    knots_t, knots_c = knots_t[keep], knots_c[keep]
+    if len(knots_t) == 1:
+        out = np.repeat(knots_c, n_frames, axis=0)
+    else:
+        out = PchipInterpolator(knots_t, knots_c, axis=0)(np.clip(times, knots_t[0], knots_t[-1]))
     return out if base is None else out + np.asarray(base, dtype=np.float64)[None, :]
 
 

@@ -32,7 +32,8 @@ Baselines: hard_concatenation (the same units, no overlap: each unit alone
 inside its own phone), context_free (each phone's unit chosen by duration
 alone, with no context target cost and no join cost: monophone units,
 overlapped as the synthesis is), phone_mean (each phone's mean c at its centre,
-placed at the target phone centres and joined by an interpolating cubic spline).
+placed at the target phone centres and joined by a shape-preserving cubic spline,
+synth.phone_mean_trajectory).
 
 - paired (under each baseline): the synthesis minus the baseline, per sentence,
   as [mean, standard error of the mean].
