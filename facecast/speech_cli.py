@@ -7,6 +7,12 @@ import sys
 from pathlib import Path
 
 from facecast.cli import _emit, _positive, number_in
+from facecast.errors import FacecastError
+
+
+class UsageError(FacecastError, ValueError):
+    """Arguments that do not go together."""
+
 
 CACHE = "out/speech/cache"
 
@@ -22,12 +28,17 @@ def cmd_align(args) -> int:
     from facecast.speech.align import align_corpus
     from facecast.speech.lipcheck import bilabial_shares
 
+    if args.method == "even-split" and (args.hmm or args.save_hmm):
+        raise UsageError("align: --hmm and --save-hmm go with an HMM method, not --method even-split")
     corpus = open_corpus(args.corpus, clips=args.clips)
     if args.method == "even-split":
         from facecast.speech.align import write_even_split
         result = write_even_split(corpus, args.output)
     else:
+        from facecast.speech.hmm import load_models
+        models = None if args.hmm is None else load_models(args.hmm)
         result = align_corpus(corpus, args.output, cache=args.cache, progress=not args.quiet,
+                              models=models, models_from=args.hmm or "", save_models=args.save_hmm,
                               rounds=args.rounds, mix_rounds=args.mix_rounds, n_mix=args.mixtures,
                               method=args.method)
     result.update(bilabial_shares(corpus, args.output))
@@ -68,15 +79,11 @@ def cmd_say(args) -> int:
     import numpy as np
 
     from facecast.codec.modelio import load_model
-    from facecast.errors import FacecastError
     from facecast.params import write_params
     from facecast.speech.inventory import check_model, load_inventory
     from facecast.speech.synth import UnitIndex, synthesise
     from facecast.speech.timing import DurationModel, targets_from_file, targets_from_text
     from facecast.speech.video import write_video
-
-    class UsageError(FacecastError, ValueError):
-        pass
 
     if args.output is None and args.params is None:
         raise UsageError("say: give -o OUT.mp4, --params OUT.npz, or both")
@@ -149,6 +156,10 @@ def add_commands(subparsers) -> None:
     p.add_argument("--mix-rounds", type=int, default=4, help="rounds with mixtures (default 4)")
     p.add_argument("--mixtures", type=_positive, default=2, help="Gaussians per state in the end (default 2)")
     p.add_argument("--clips", type=_positive, default=None, help="use only the first N clips")
+    p.add_argument("--hmm", default=None,
+                   help="align with these phone HMMs (from --save-hmm) instead of training on "
+                        "the corpus: new sentences of a talker with the HMMs of its corpus")
+    p.add_argument("--save-hmm", default=None, help="write the HMMs used to this file (.npz)")
     p.add_argument("--cache", default=CACHE, help=f"feature cache folder (default {CACHE})")
     p.add_argument("--json", action="store_true", help="one JSON object")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress")

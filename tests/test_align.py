@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from facecast.corpus import Word, open_corpus, read_alignment
+from facecast.corpus import Corpus, Word, open_corpus, read_alignment
 from facecast.errors import CorpusError
 from facecast.speech import hmm
 from facecast.speech.audio import HOP_SECONDS, deltas, mfcc
@@ -143,3 +143,60 @@ def test_grid_alignment_writes_textgrids_inside_the_word_boundaries(tmp_path):
             inside = [p for p in phones if w.start - 1e-6 <= p.start and p.end <= w.end + 1e-6]
             assert inside and inside[0].start == pytest.approx(w.start) \
                 and inside[-1].end == pytest.approx(w.end)
+
+
+def test_phone_hmms_round_trip_and_a_bad_file_is_named(tmp_path):
+    rng = np.random.default_rng(5)
+    segs, _truth = _toy_segments(rng)
+    models, _ = hmm.train_baum_welch(["A", "B", "sil"], segs, 2, 1, 2)
+    path = tmp_path / "hmm.npz"
+    hmm.save_models(models, path)
+    back = hmm.load_models(path)
+    assert back.phones == models.phones
+    for name in ("weights", "means", "variances", "log_stay"):
+        assert np.array_equal(getattr(back, name), getattr(models, name))
+    for seg in segs[:3]:                                   # the same alignment either way
+        assert np.array_equal(hmm.align_segment(back, seg)[1], hmm.align_segment(models, seg)[1])
+    good = dict(np.load(path, allow_pickle=False))
+    for field, value, match in (("variances", -good["variances"], "'variances': not all positive"),
+                                ("weights", good["weights"] * 2, "'weights'"),
+                                ("means", good["means"][:, :2], "'means' has shape"),
+                                ("format", np.array("other"), "'format'")):
+        np.savez(tmp_path / "bad.npz", **{**good, field: value})
+        with pytest.raises(hmm.HMMFileError, match=rf"bad\.npz: .*{match}"):
+            hmm.load_models(tmp_path / "bad.npz")
+    (tmp_path / "junk.npz").write_bytes(b"no zip here")
+    with pytest.raises(hmm.HMMFileError, match="junk.npz: not a readable phone-HMM file"):
+        hmm.load_models(tmp_path / "junk.npz")
+
+
+@pytest.mark.corpus
+@pytest.mark.skipif(not (GRID / "video").is_dir(), reason=f"{GRID} not present")
+def test_new_sentences_align_with_the_hmms_of_the_talkers_corpus(tmp_path, capsys):
+    """Saved HMMs align other clips exactly as the training run would have; a phone they
+    never saw is an error naming the word, before anything is written."""
+    from facecast.cli import main
+    from facecast.speech.align import align_corpus
+
+    corpus = open_corpus(GRID, clips=8)
+    train = Corpus(corpus.root, corpus.clips[:6])
+    new = Corpus(corpus.root, corpus.clips[6:])
+    saved = tmp_path / "hmm.npz"
+    align_corpus(train, tmp_path / "a", cache=tmp_path / "cache", progress=False, rounds=2,
+                 mix_rounds=0, n_mix=1, save_models=saved)
+    models = hmm.load_models(saved)
+    result = align_corpus(new, tmp_path / "b", cache=tmp_path / "cache", progress=False,
+                          models=models, models_from=str(saved))
+    assert result["clips"] == 2 and result["hmm"] == str(saved)
+    for clip in new.clips:
+        assert read_phones(tmp_path / "b" / f"{clip.name}.TextGrid")
+    # The CLI: --hmm with the even split is refused; an unseen phone is named.
+    assert main(["align", str(GRID), "-o", str(tmp_path / "c"), "--method", "even-split",
+                 "--hmm", str(saved)]) == 2
+    assert "--hmm and --save-hmm go with an HMM method" in capsys.readouterr().err
+    narrow = hmm.PhoneModels(["sil"], models.weights[:1], models.means[:1], models.variances[:1],
+                             models.log_stay[:1])
+    with pytest.raises(CorpusError, match="word 'bin' needs phone B, which the HMMs of x.npz"):
+        align_corpus(new, tmp_path / "d", cache=tmp_path / "cache", progress=False,
+                     models=narrow, models_from="x.npz")
+    assert not (tmp_path / "d").exists()

@@ -161,12 +161,37 @@ def write_even_split(corpus: Corpus, out_dir: str | Path) -> dict:
     return {"clips": len(corpus.clips), "phones": n, "method": "even split", "output": str(out_dir)}
 
 
+def check_phones(models: hmm.PhoneModels, words: list[ClipWords], where: str) -> None:
+    """CorpusError naming the first word with a phone the HMMs were not trained on."""
+    known = set(models.phones)
+    for cw in words:
+        for w, prons in zip(cw.words, cw.prons):
+            missing = sorted({p for pron in prons for p in pron} - known)
+            if missing:
+                raise CorpusError(f"{cw.clip.alignment or cw.clip.name}: word {w.word!r} needs phone "
+                                  f"{missing[0]}, which the HMMs of {where} were not trained on")
+
+
 def align_corpus(corpus: Corpus, out_dir: str | Path, cache: str | Path | None = "out/speech/cache",
-                 progress: bool = True, **train_args) -> dict:
-    """Train on ``corpus``, align every clip, write ``<out_dir>/<clip>.TextGrid``."""
+                 progress: bool = True, models: hmm.PhoneModels | None = None,
+                 models_from: str = "", save_models: str | Path | None = None,
+                 **train_args) -> dict:
+    """Align every clip of ``corpus``, write ``<out_dir>/<clip>.TextGrid``.
+
+    The HMMs are trained on ``corpus`` itself, unless ``models`` (``hmm.load_models`` of
+    ``models_from``) are given: then new sentences of a talker are aligned with the HMMs
+    of that talker's corpus, which a handful of clips could not train. ``save_models``
+    writes the HMMs used."""
     out_dir = Path(out_dir)
+    if models is None:
+        models, words, feats, history = train_models(corpus, cache, progress=progress, **train_args)
+    else:
+        words = [clip_words(c) for c in corpus.clips]
+        check_phones(models, words, models_from or "the given file")
+        feats, history = corpus_features(corpus, cache, progress), []
     out_dir.mkdir(parents=True, exist_ok=True)
-    models, words, feats, history = train_models(corpus, cache, progress=progress, **train_args)
+    if save_models is not None:
+        hmm.save_models(models, save_models)
     n_phones = 0
     for cw in track(words, "aligning", enabled=progress):
         phones: list[Interval] = []
@@ -178,6 +203,7 @@ def align_corpus(corpus: Corpus, out_dir: str | Path, cache: str | Path | None =
                      for w in cw.words]
         write_textgrid(out_dir / f"{cw.clip.name}.TextGrid", {"words": word_tier, "phones": phones}, xmax)
     return {"clips": len(words), "phones": n_phones, "hmm_phones": len(models.phones),
+            "hmm": str(models_from) if models_from else "trained on this corpus",
             "log_likelihood_per_frame": [round(h, 4) for h in history], "output": str(out_dir)}
 
 

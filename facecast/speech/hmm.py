@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import logsumexp
 
+from facecast.errors import FacecastError
+
 N_STATES = 3
 VAR_FLOOR = 0.01          # of the global variance, per dimension
 NEG = -1e30
@@ -319,3 +321,60 @@ def train_baum_welch(phones: list[str], segments: list[Segment], rounds: int = 6
         if progress is not None:
             progress(r + 1, len(plan), score)
     return models, history
+
+
+# --------------------------------------------------------------------------- files
+
+HMM_FORMAT = "facecast-phone-hmms"
+HMM_VERSION = 1
+
+
+class HMMFileError(FacecastError, ValueError):
+    """A phone-HMM file cannot be used; the message names the file and the field."""
+
+
+def save_models(models: PhoneModels, path) -> None:
+    """``models`` as an .npz of plain arrays (no pickle), written through a temporary file."""
+    from pathlib import Path
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".part")
+    with open(tmp, "wb") as f:
+        np.savez(f, format=np.array(HMM_FORMAT), version=np.array(HMM_VERSION),
+                 phones=np.array(models.phones), weights=models.weights, means=models.means,
+                 variances=models.variances, log_stay=models.log_stay)
+    tmp.replace(path)
+
+
+def load_models(path) -> PhoneModels:
+    """The phone HMMs saved by ``save_models``; HMMFileError naming what is wrong."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            a = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError) as e:
+        raise HMMFileError(f"{path}: not a readable phone-HMM file ({e})") from None
+
+    def need(ok: bool, what: str) -> None:
+        if not ok:
+            raise HMMFileError(f"{path}: {what}")
+
+    for key in ("format", "version", "phones", "weights", "means", "variances", "log_stay"):
+        need(key in a, f"field {key!r} missing")
+    need(str(a["format"]) == HMM_FORMAT, f"field 'format' is {str(a['format'])!r}, not {HMM_FORMAT!r}")
+    need(int(a["version"]) == HMM_VERSION, f"field 'version' is {a['version']}, this facecast reads {HMM_VERSION}")
+    phones = [str(p) for p in a["phones"].reshape(-1)]
+    w, mu, var, stay = a["weights"], a["means"], a["variances"], a["log_stay"]
+    need(mu.ndim == 4 and mu.shape[0] == len(phones) and mu.shape[1] == N_STATES,
+         f"field 'means' has shape {mu.shape}, expected ({len(phones)}, {N_STATES}, M, D)")
+    need(var.shape == mu.shape, f"field 'variances' has shape {var.shape}, expected {mu.shape}")
+    need(w.shape == mu.shape[:3], f"field 'weights' has shape {w.shape}, expected {mu.shape[:3]}")
+    need(stay.shape == mu.shape[:2], f"field 'log_stay' has shape {stay.shape}, expected {mu.shape[:2]}")
+    for name, x in (("weights", w), ("means", mu), ("variances", var), ("log_stay", stay)):
+        need(x.dtype.kind == "f" and bool(np.all(np.isfinite(x))), f"field {name!r}: not finite floats")
+    need(bool(np.all(var > 0)), "field 'variances': not all positive")
+    need(bool(np.all(w >= 0)) and np.allclose(w.sum(axis=2), 1.0, atol=1e-6),
+         "field 'weights': each state's mixture weights must be >= 0 and sum to 1")
+    need(bool(np.all(stay <= 0)), "field 'log_stay': self-loop log probabilities must be <= 0")
+    need(len(set(phones)) == len(phones), "field 'phones': repeated phone")
+    return PhoneModels(phones, w.astype(np.float64), mu.astype(np.float64),
+                       var.astype(np.float64), stay.astype(np.float64))
