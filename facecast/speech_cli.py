@@ -92,6 +92,18 @@ def cmd_say(args) -> int:
     model = load_model(args.model)
     inv = load_inventory(args.inventory)
     check_model(inv, model, args.inventory)
+    face = None
+    if args.face is not None:
+        from facecast.codec.pointsets import model_points
+        from facecast.speech.compose import check_same_units
+
+        face_model, face_inv = load_model(args.face[0]), load_inventory(args.face[1])
+        check_model(face_inv, face_model, args.face[1])
+        if model_points(model) is None or model_points(face_model) is not None:
+            raise UsageError("say: --face draws a region model (built with --points) over a "
+                             "whole-face one: give the region model first, the whole face after --face")
+        check_same_units(inv, face_inv, args.face[1])
+        face = (face_model, face_inv)
     index = UnitIndex.of(inv)
     durations = DurationModel(inv)
     if args.timing is not None:
@@ -107,9 +119,17 @@ def cmd_say(args) -> int:
     pose = np.tile(inv.background_pose, (len(c), 1))
     if args.params:
         write_params(args.params, pose, c, 25, np.arange(len(c)))
-    if args.output:
+    if args.output and face is None:
         renderer = model.renderer
         frames = (renderer.render(pose[k], c[k], inv.background) for k in range(len(c)))
+        write_video(args.output, frames, inv.fps, audio=args.audio)
+    elif args.output:
+        from facecast.speech.compose import face_trajectory, render_composite
+
+        face_model, face_inv = face
+        face_c = face_trajectory(UnitIndex.of(face_inv), choice.units, targets, len(c))
+        frames = (render_composite(face_model, face_inv.background_pose, face_c[k], model, c[k],
+                                   face_inv.background) for k in range(len(c)))
         write_video(args.output, frames, inv.fps, audio=args.audio)
     levels = {lv: choice.levels.count(lv) for lv in dict.fromkeys(choice.levels)}
     print(f"{args.output or args.params}: {len(c)} frames, {len(targets)} phones "
@@ -190,6 +210,10 @@ def add_commands(subparsers) -> None:
     p.add_argument("--pause", type=_seconds, default=0.3, help="silence before and after, seconds (default 0.3)")
     p.add_argument("--spell-unknown", action="store_true",
                    help="read words missing from the dictionary letter by letter (else an error)")
+    p.add_argument("--face", nargs=2, metavar=("FACE_MODEL", "FACE_INVENTORY"), default=None,
+                   help="with a region MODEL (--points mouth): draw it over this whole-face model, "
+                        "driven by the same units, so the jaw moves too (the inventories must "
+                        "come from the same clips and TextGrids)")
     p.set_defaults(func=cmd_say)
 
 

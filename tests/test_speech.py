@@ -249,3 +249,42 @@ def test_eval_synth_of_a_mouth_model_measures_the_mouth_in_the_full_scheme(tmp_p
     assert result["tracked"]["mouth_nme"] < 0.02 and result["tracked"]["mouth_nme"] <= result["mouth_nme"]
     with av.open(str(video)) as c:
         assert c.streams.video[0].codec_context.width == 2 * synthetic_corpus_width(synthetic_corpus)
+
+
+def test_say_draws_a_mouth_model_over_a_whole_face_driven_by_the_same_units(tmp_path, train_corpus,
+                                                                          synthetic_corpus, model, capsys):
+    from facecast.codec.build import build_model
+    from facecast.codec.modelio import load_model
+    from facecast.codec.pointsets import point_set
+    from facecast.corpus import Corpus, read_landmarks
+    from facecast.speech.inventory import build_inventory
+
+    align = tmp_path / "align"
+    _even_textgrids(synthetic_corpus, align)
+    mouth = build_model(train_corpus, points=point_set("mouth"), progress=False)[0]
+    paths = {}
+    for name, m in (("mouth", mouth), ("face", model)):
+        paths[name] = (tmp_path / f"{name}.fcm", tmp_path / f"{name}-inv.npz")
+        save_model(m, paths[name][0])
+        save_inventory(build_inventory(load_model(paths[name][0]), train_corpus, align, cache=None,
+                                       progress=False), paths[name][1])
+    out = tmp_path / "say.mp4"
+    argv = [*paths["mouth"], "bin blue", "-o", out, "--face", *paths["face"]]
+    assert main([str(a) for a in ["say", *argv]]) == 0
+    with av.open(str(out)) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    assert len(frames) > 10
+    # The face moves below the mouth region too: the jaw is the whole-face model's.
+    chin = read_landmarks(train_corpus.clips[0])[0][8].astype(int)
+    patch = np.array([f[chin[1] - 6:chin[1] + 6, chin[0] - 6:chin[0] + 6].astype(float) for f in frames])
+    assert patch.std(axis=0).mean() > 2.0            # 4.1 here; 0.46 with the mouth over a still frame
+    # Wrong order, or inventories of other units: clear errors, nothing written.
+    bad = tmp_path / "bad.mp4"
+    assert main([str(a) for a in ["say", *paths["face"], "bin", "-o", bad, "--face", *paths["mouth"]]]) == 2
+    assert "--face draws a region model" in capsys.readouterr().err and not bad.exists()
+    other = build_inventory(load_model(paths["face"][0]), Corpus(train_corpus.root, train_corpus.clips[:2]),
+                            align, cache=None, progress=False)
+    save_inventory(other, tmp_path / "other.npz")
+    assert main([str(a) for a in ["say", *paths["mouth"], "bin", "-o", bad, "--face", paths["face"][0],
+                                  tmp_path / "other.npz"]]) == 2
+    assert "not the same units" in capsys.readouterr().err and not bad.exists()
