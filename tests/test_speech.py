@@ -288,3 +288,38 @@ def test_say_draws_a_mouth_model_over_a_whole_face_driven_by_the_same_units(tmp_
     assert main([str(a) for a in ["say", *paths["mouth"], "bin", "-o", bad, "--face", paths["face"][0],
                                   tmp_path / "other.npz"]]) == 2
     assert "not the same units" in capsys.readouterr().err and not bad.exists()
+
+
+def test_caches_follow_the_files_not_the_clip_names(tmp_path, model, synthetic_root, monkeypatch):
+    """Another corpus's clip of the same name (GRID's talkers share sentence codes) is
+    projected and its audio analysed afresh, not served from the first corpus's cache."""
+    import shutil
+
+    from facecast.corpus import open_corpus
+    from facecast.speech.align import corpus_features
+    from facecast.speech.tracks import corpus_tracks
+
+    other = tmp_path / "synthetic-corpus"          # the same folder name: the same MFCC cache file
+    shutil.copytree(synthetic_root, other)
+    first = open_corpus(synthetic_root, clips=1)
+    name = first.clips[0].name
+    lm_path = other / "landmarks" / f"{name}.npy"
+    lms = np.load(lm_path)
+    np.save(lm_path, lms + np.array([3.0, -2.0], dtype=lms.dtype))     # the face 3 px to the right
+    shutil.copy(synthetic_root / "video" / sorted(p.name for p in (synthetic_root / "video").iterdir())[1],
+                next((other / "video").glob(f"{name}.*")))            # another clip's picture and sound
+    second = open_corpus(other, clips=1)
+    cache = tmp_path / "cache"
+    a = corpus_tracks(model, first, cache, progress=False)[name]
+    b = corpus_tracks(model, second, cache, progress=False)[name]
+    fresh = corpus_tracks(model, second, None, progress=False)[name]
+    assert np.allclose(b.pose, fresh.pose) and np.allclose(b.c, fresh.c)
+    assert not np.allclose(a.pose, b.pose)
+    # The synthetic talker is silent: stand in for the MFCCs with the video's bytes.
+    from facecast.speech import audio
+    monkeypatch.setattr(audio, "clip_features",
+                        lambda path: np.frombuffer(open(path, "rb").read()[-64:], np.uint8).astype(np.float32))
+    fa = corpus_features(first, cache, progress=False)[name]
+    fb = corpus_features(second, cache, progress=False)[name]
+    assert np.array_equal(fb, corpus_features(second, None, progress=False)[name])
+    assert fa.shape != fb.shape or not np.allclose(fa, fb)

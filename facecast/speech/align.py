@@ -24,7 +24,7 @@ from facecast.corpus import Clip, Corpus, Word, read_alignment
 from facecast.errors import CorpusError
 from facecast.progress import track
 from facecast.speech import audio, hmm
-from facecast.speech.cache import read_cache, write_cache
+from facecast.speech.cache import is_current, read_cache, source_id, write_cache
 from facecast.speech.lexicon import SILENCE, UnknownWordError, pronunciations
 from facecast.speech.textgrid import Interval, write_textgrid
 
@@ -57,9 +57,12 @@ def corpus_features(corpus: Corpus, cache: str | Path | None, progress: bool = T
     """MFCCs of every clip's audio, cached as one .npz per corpus folder name."""
     path = None if cache is None else Path(cache) / f"mfcc-{Path(corpus.root).resolve().name}.npz"
     stored = read_cache(path)
-    todo = [c for c in corpus.clips if c.name not in stored]
+    sources = {c.name: source_id(c.video) for c in corpus.clips}
+    todo = [c for c in corpus.clips
+            if c.name not in stored or not is_current(stored, c.name, sources[c.name])]
     for clip in track(todo, "audio features", enabled=progress and bool(todo)):
         stored[clip.name] = audio.clip_features(clip.video)
+        stored[f"{clip.name}.source"] = np.array(sources[clip.name])
     if todo:
         write_cache(path, stored)
     return {c.name: stored[c.name] for c in corpus.clips}

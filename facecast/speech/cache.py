@@ -32,3 +32,26 @@ def write_cache(path: Path | None, arrays: dict[str, np.ndarray]) -> None:
     with open(tmp, "wb") as f:
         np.savez(f, **arrays)
     tmp.replace(path)
+
+
+def source_id(*paths) -> str:
+    """Which files a cached entry was computed from: resolved path, size and mtime of each.
+
+    Clip names alone do not identify a clip: GRID's talkers share sentence codes
+    ("bbaf2n" exists for every talker), so a cache keyed by name would hand one
+    talker's features to another's clip."""
+    parts = []
+    for p in paths:
+        p = Path(p)
+        try:
+            st = p.stat()
+            parts.append(f"{p.resolve()}:{st.st_size}:{st.st_mtime_ns}")
+        except OSError:
+            parts.append(f"{p}:missing")
+    return "|".join(parts)
+
+
+def is_current(stored: dict[str, np.ndarray], name: str, source: str) -> bool:
+    """Whether ``stored`` holds ``name`` computed from ``source`` (``source_id``)."""
+    key = f"{name}.source"
+    return key in stored and str(stored[key]) == source

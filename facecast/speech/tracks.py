@@ -6,7 +6,8 @@ landmarks are filled by linear interpolation between their neighbours and
 flagged ``valid = False``, so a trajectory is always defined at every frame.
 Projection costs about a second per GRID clip, so results are cached in an
 ``.npz`` named by the model id (no pickle; arrays ``<clip>.pose``, ``<clip>.c``,
-``<clip>.valid``).
+``<clip>.valid``, and ``<clip>.source``: the video and landmark files they came from,
+so another corpus's clip of the same name is projected afresh).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import numpy as np
 from facecast.codec.model import Model, project
 from facecast.corpus import Clip, Corpus, iter_video, read_landmarks
 from facecast.progress import track
-from facecast.speech.cache import read_cache, write_cache
+from facecast.speech.cache import is_current, read_cache, source_id, write_cache
 
 
 @dataclass(frozen=True)
@@ -64,11 +65,14 @@ def corpus_tracks(model: Model, corpus: Corpus, cache: str | Path | None = None,
     path = None if cache is None else Path(cache) / f"tracks-{model.model_id[:16]}.npz"
     stored = read_cache(path)
     out: dict[str, Track] = {}
-    todo = [clip for clip in corpus.clips if f"{clip.name}.c" not in stored]
+    sources = {c.name: source_id(c.video, c.landmarks) for c in corpus.clips}
+    todo = [clip for clip in corpus.clips
+            if f"{clip.name}.c" not in stored or not is_current(stored, clip.name, sources[clip.name])]
     for clip in track(todo, "projecting clips", enabled=progress and bool(todo)):
         t = project_clip(model, clip)
         stored[f"{clip.name}.pose"], stored[f"{clip.name}.c"] = t.pose, t.c
         stored[f"{clip.name}.valid"] = t.valid
+        stored[f"{clip.name}.source"] = np.array(sources[clip.name])
     if todo:
         write_cache(path, stored)
     for clip in corpus.clips:
