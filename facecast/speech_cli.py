@@ -119,17 +119,16 @@ def cmd_say(args) -> int:
     pose = np.tile(inv.background_pose, (len(c), 1))
     if args.params:
         write_params(args.params, pose, c, 25, np.arange(len(c)))
-    if args.output and face is None:
-        renderer = model.renderer
-        frames = (renderer.render(pose[k], c[k], inv.background) for k in range(len(c)))
-        write_video(args.output, frames, inv.fps, audio=args.audio)
-    elif args.output:
-        from facecast.speech.compose import face_trajectory, render_composite
+    if args.output:
+        if face is None:
+            frames = (model.renderer.render(pose[k], c[k], inv.background) for k in range(len(c)))
+        else:
+            from facecast.speech.compose import face_trajectory, render_composite
 
-        face_model, face_inv = face
-        face_c = face_trajectory(UnitIndex.of(face_inv), choice.units, targets, len(c))
-        frames = (render_composite(face_model, face_inv.background_pose, face_c[k], model, c[k],
-                                   face_inv.background) for k in range(len(c)))
+            face_model, face_inv = face
+            face_c = face_trajectory(UnitIndex.of(face_inv), choice.units, targets, len(c))
+            frames = (render_composite(face_model, face_inv.background_pose, face_c[k], model, c[k],
+                                       face_inv.background) for k in range(len(c)))
         write_video(args.output, frames, inv.fps, audio=args.audio)
     levels = {lv: choice.levels.count(lv) for lv in dict.fromkeys(choice.levels)}
     print(f"{args.output or args.params}: {len(c)} frames, {len(targets)} phones "
