@@ -114,8 +114,7 @@ def cmd_say(args) -> int:
                   f"as {' '.join(phones)}", file=sys.stderr)
         targets = targets_from_text(args.text, durations, rate=args.rate, pause=args.pause,
                                     spell_unknown=args.spell_unknown, on_fallback=fallback)
-    # The background's clip: its face at rest, moved to a sentence's mean level.
-    c, choice = synthesise(index, targets, base=index.base_for(index.rest[0]))
+    c, choice = synthesise(index, targets, base=index.background_level())
     pose = np.tile(inv.background_pose, (len(c), 1))
     if args.params:
         write_params(args.params, pose, c, 25, np.arange(len(c)))

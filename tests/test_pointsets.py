@@ -13,7 +13,7 @@ from facecast.codec.model import project
 from facecast.codec.modelio import load_model, model_info, save_model
 from facecast.codec.pointsets import full_scheme, model_landmarks, point_set, take_points
 from facecast.codec.warp import sample_frame
-from facecast.corpus import iter_labelled_frames, read_landmarks
+from facecast.corpus import iter_labelled_frames
 from facecast.errors import FacecastError, ModelError
 
 MOUTH = point_set("mouth")
@@ -45,8 +45,7 @@ def test_a_mouth_model_takes_its_points_out_of_full_landmarks(mouth_model, train
     assert full.shape == (68, 2) and np.isnan(full[36]).all()
     assert np.allclose(full[list(MOUTH)], rebuilt)
     assert np.abs(full[62] - lm[62]).max() < 2.0          # the projection fits its own frame
-    assert model_landmarks(mouth_model, rebuilt) is not None  # already the model's points: unchanged
-    assert np.array_equal(model_landmarks(mouth_model, rebuilt), rebuilt)
+    assert np.array_equal(model_landmarks(mouth_model, rebuilt), rebuilt)  # already the model's points
 
 
 def test_points_survive_the_model_file_and_a_bad_list_is_refused(mouth_model, tmp_path):
@@ -116,7 +115,6 @@ def test_build_cli_writes_a_centred_mouth_model(tmp_path, synthetic_root, capsys
     assert main(["build", str(synthetic_root), "-o", str(tmp_path / "x.fcm"), "--points", "lips"]) == 2
     assert "--points: unknown point set 'lips'" in capsys.readouterr().err
     assert not (tmp_path / "x.fcm").exists()
-    assert len(read_landmarks(next(iter(sorted((synthetic_root / "landmarks").iterdir()))))[0]) == 68
 
 
 def test_eval_codec_of_a_mouth_model_is_valid_json(tmp_path, mouth_model, synthetic_root, capsys):

@@ -31,8 +31,7 @@ def check_same_units(region: Inventory, face: Inventory, where: str) -> None:
 def face_trajectory(face_index: UnitIndex, units: list[int], targets: list[Interval],
                     n_frames: int) -> np.ndarray:
     """The whole face's c for units chosen in the region inventory, at the background's level."""
-    return concatenate(face_index, units, targets, n_frames, 1.0,
-                       face_index.base_for(face_index.rest[0]))
+    return concatenate(face_index, units, targets, n_frames, 1.0, face_index.background_level())
 
 
 def render_composite(face_model: Model, face_pose: np.ndarray, face_c: np.ndarray,

@@ -152,10 +152,10 @@ class UnitIndex:
     placement) does not jump at every join. A sentence's level is its mean face;
     where only its resting face is known (the face before it speaks: ``say``'s
     background, a held-out clip's leading silence), ``base_for`` adds the mean step
-    from rest to level over the inventory. Measured against offsets from the resting
-    face itself (5-fold over the inventory's clips, mouth model): corr +0.011 and DTW
-    143.0 -> 133.5, because a silence of half a second is a noisier anchor than a
-    whole sentence.
+    from rest to level over the inventory. Against offsets from the resting face itself
+    (five folds over the inventory's clips, mouth model; a development script, not kept,
+    since the old offsets are gone): corr +0.011 and DTW 143.0 -> 133.5, because a
+    silence of half a second is a noisier anchor than a whole sentence.
     """
 
     inv: Inventory
@@ -217,6 +217,23 @@ class UnitIndex:
         """A sentence's expected level (mean c) from its resting face."""
         return np.asarray(rest, dtype=np.float64) + self.rest_to_level
 
+    def background_level(self) -> np.ndarray:
+        """The level to synthesise at in the inventory's background frame (of its first clip)."""
+        return self.base_for(self.rest[0])
+
+    def units_of(self, phone: str) -> tuple[np.ndarray, bool]:
+        """The units of ``phone``, or (substituted = True) of the phones of its viseme class
+        when the inventory has none; SynthesisError when it has neither."""
+        units = self.by_phone.get(phone)
+        if units is not None:
+            return units, False
+        cls = VISEME_OF.get(phone)
+        alike = [p for p in VISEMES.get(cls, ()) if p in self.by_phone] if cls else []
+        if not alike:
+            raise SynthesisError(f"phone {phone!r}: the inventory has no unit of it "
+                                 f"or of its viseme class ({cls or 'unknown phone'})")
+        return np.concatenate([self.by_phone[p] for p in alike]), True
+
     def clip_offsets(self, j: int) -> np.ndarray:
         return self.offsets[self.inv.clip_start[j]:self.inv.clip_start[j + 1]]
 
@@ -247,16 +264,8 @@ def select_units(index: UnitIndex, targets: list[Interval], w: Weights = Weights
     for i, t in enumerate(targets):
         left = labels[i - 1] if i else EDGE
         right = labels[i + 1] if i + 1 < len(labels) else EDGE
-        units = index.by_phone.get(t.label)
-        extra = 0.0
-        if units is None:
-            cls = VISEME_OF.get(t.label)
-            alike = [p for p in VISEMES.get(cls, ()) if p in index.by_phone] if cls else []
-            if not alike:
-                raise SynthesisError(f"phone {t.label!r}: the inventory has no unit of it "
-                                     f"or of its viseme class ({cls or 'unknown phone'})")
-            units = np.concatenate([index.by_phone[p] for p in alike])
-            extra = w.substitute
+        units, substituted = index.units_of(t.label)
+        extra = w.substitute if substituted else 0.0
         dur = max(t.end - t.start, 1e-3)
         cost = extra + w.duration * np.abs(np.log(inv.duration[units] / dur))
         if use_context:
@@ -351,13 +360,7 @@ def phone_mean_trajectory(index: UnitIndex, targets: list[Interval], n_frames: i
     inv = index.inv
     knots_t, knots_c = [], []
     for t in targets:
-        units = index.by_phone.get(t.label)
-        if units is None:
-            cls = VISEME_OF.get(t.label)
-            alike = [p for p in VISEMES.get(cls, ()) if p in index.by_phone]
-            if not alike:
-                raise SynthesisError(f"phone {t.label!r}: not in the inventory")
-            units = np.concatenate([index.by_phone[p] for p in alike])
+        units, _substituted = index.units_of(t.label)
         knots_t.append(0.5 * (t.start + t.end))
         knots_c.append(index.c_mid[units].mean(axis=0))
     times = np.arange(n_frames) / inv.fps
