@@ -171,7 +171,8 @@ def appearance_gram(data: np.ndarray, block: int = GRAM_BLOCK,
 
     ``data`` (n, d) is centred IN PLACE (it is the caller's 1.7 GB scratch
     matrix; a copy would double the peak). Only the blocks on and below the
-    diagonal are multiplied, and mirrored, so the cost is n^2 d flops.
+    diagonal are multiplied, and mirrored, so the cost is n^2 d flops and the
+    result is exactly symmetric on every processor.
     """
     if data.ndim != 2:
         raise ValueError(f"data: expected (n, d), got {data.shape}")
@@ -185,9 +186,14 @@ def appearance_gram(data: np.ndarray, block: int = GRAM_BLOCK,
                   enabled=progress) as bar:
         for start in starts:
             stop = min(start + block, n)
-            g = data[start:stop] @ data[:stop].T
-            gram[start:stop, :stop] = g
-            gram[:stop, start:stop] = g.T
+            gram[start:stop, :stop] = data[start:stop] @ data[:stop].T
+            # Mirror from one triangle, so the result is symmetric to the last bit:
+            # whether a product's diagonal block comes out exactly symmetric
+            # depends on the BLAS kernel the processor selects.
+            diagonal = gram[start:stop, start:stop]
+            upper = np.triu_indices(stop - start, 1)
+            diagonal[upper] = diagonal.T[upper]
+            gram[:start, start:stop] = gram[start:stop, :start].T
             bar.update(stop)
     return gram
 

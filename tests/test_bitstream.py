@@ -48,6 +48,58 @@ def test_vectors_decode_to_the_expected_parameters_exactly():
             assert f.pose.tolist() == w["pose"] and f.c.tolist() == w["c"]   # bit for bit
 
 
+# Decodes both vector streams and prints every frame; floats by repr, which round-trips.
+_DECODE_VECTORS = """
+import json, sys
+from pathlib import Path
+from types import SimpleNamespace
+import numpy as np
+from facecast.codec.bitstream import Decoder, split_stream
+v = Path(sys.argv[1])
+info = json.loads((v / "model.json").read_text())
+seg = json.loads((v / "expected-segments.json").read_text())
+key = SimpleNamespace(model_id=info["model_id"], combined_variances=np.array(info["combined_variances"]),
+                      segment_variances=[np.array(s) for s in seg["segment_variances"]])
+out = []
+for name in ("stream.fcs", seg["stream_file"]):
+    header, packets = split_stream((v / name).read_bytes())
+    decoder = Decoder(header, key)
+    for data in packets:
+        for f in decoder.decode(data):
+            out.append([f.pts, f.pose.tolist(), f.c.tolist(),
+                        [None if s is None else s.tolist() for s in f.segments]])
+print(json.dumps(out))
+"""
+
+
+def test_vectors_decode_the_same_whatever_blas_does():
+    """The decoder's output is promised bit for bit, so it must not touch BLAS: the
+    vectors decode alike with 1 and 2 BLAS threads and with OpenBLAS made to pick
+    another processor's kernels (as on another machine), and match expected.json."""
+    import os
+    import subprocess
+    import sys
+
+    runs = {}
+    for threads in ("1", "2"):
+        for core in ("", "Sandybridge"):
+            env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads,
+                       MKL_NUM_THREADS=threads)
+            env.pop("OPENBLAS_CORETYPE", None)
+            if core:
+                env["OPENBLAS_CORETYPE"] = core
+            done = subprocess.run([sys.executable, "-c", _DECODE_VECTORS, str(VECTORS)], env=env,
+                                  capture_output=True, text=True, timeout=120)
+            assert done.returncode == 0, done.stderr
+            runs[threads, core] = json.loads(done.stdout)
+    first = runs["1", ""]
+    assert all(r == first for r in runs.values())
+    expected, _ = vector_packets()
+    plain = [f for p in expected["packets"] for f in p["frames"]]
+    assert len(first) > len(plain)                     # the segment stream's frames follow
+    assert [[f["pts"], f["pose"], f["c"]] for f in plain] == [r[:3] for r in first[:len(plain)]]
+
+
 def test_vector_header_fields():
     expected, _ = vector_packets()
     header = StreamHeader.from_bytes((VECTORS / "header.bin").read_bytes())
