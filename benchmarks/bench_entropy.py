@@ -24,10 +24,10 @@ from _common import CORPUS, ROOT, need_corpus
 from facecast.codec import encoder as encoder_module
 from facecast.codec.encoder import encode_all
 from facecast.codec.entropy import exp_golomb_bits, ideal_bits
-from facecast.codec.modelio import load_model
+from facecast.model.modelio import load_model
 from facecast.codec.ratecontrol import plan_two_pass
-from facecast.codec_eval import clip_params, held_out_corpus
-from facecast.corpus import open_corpus
+from facecast.evaluation.codec import clip_params, held_out_corpus
+from facecast.corpus.reader import open_corpus
 
 
 def main() -> None:

@@ -38,12 +38,12 @@ def main(argv=None) -> int:
     ap.add_argument("--kbps", type=float, default=2.0)
     args = ap.parse_args(argv)
 
-    from facecast.codec.compact import load_any_model
+    from facecast.model.compact import load_any_model
     from facecast.codec.encoder import encode_all
     from facecast.codec.ratecontrol import plan_two_pass
-    from facecast.codec_eval import clip_params, held_out_corpus
-    from facecast.corpus import open_corpus
-    from facecast.evaluate import ErrorPool
+    from facecast.evaluation.codec import clip_params, held_out_corpus
+    from facecast.corpus.reader import open_corpus
+    from facecast.evaluation.reconstruct import ErrorPool
     from facecast.net.loopback import reference_decode
     from facecast.player.timeline import Timeline
     from facecast.plugins.interpolation import interpolators

@@ -17,10 +17,10 @@ import time
 import numpy as np
 
 from _common import CORPUS, need_corpus
-from facecast.codec.build import collect_shapes, hull_area, make_reference, sample_appearance
-from facecast.codec.pca import pca
-from facecast.codec.procrustes import generalised_procrustes
-from facecast.corpus import Corpus, open_corpus
+from facecast.model.build import collect_shapes, hull_area, make_reference, sample_appearance
+from facecast.model.pca import pca
+from facecast.model.procrustes import generalised_procrustes
+from facecast.corpus.reader import Corpus, open_corpus
 
 
 def captured(data: np.ndarray, mean: np.ndarray, components: np.ndarray) -> float:

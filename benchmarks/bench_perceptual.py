@@ -66,9 +66,9 @@ def main() -> None:
         print(json.dumps(summary))
         return
 
-    from facecast.codec.build import build_model
-    from facecast.codec.modelio import load_model, save_model
-    from facecast.corpus import open_corpus
+    from facecast.model.build import build_model
+    from facecast.model.modelio import load_model, save_model
+    from facecast.corpus.reader import open_corpus
     from facecast.perceptual.movies import variance_share
     from facecast.perceptual.objective import run_objective
 

@@ -37,8 +37,8 @@ def main() -> None:
 
     from playwright.sync_api import sync_playwright
 
-    from facecast.codec.modelio import load_model
-    from facecast.corpus import open_corpus
+    from facecast.model.modelio import load_model
+    from facecast.corpus.reader import open_corpus
     from facecast.perceptual import store
     from facecast.perceptual.media import prepare_media
     from facecast.perceptual.movies import PAPER_TESTS, parse_tests, variance_share

@@ -23,11 +23,11 @@ import cv2
 import numpy as np
 
 from _common import CORPUS, ROOT, need_corpus
-from facecast.codec.build import build_model
-from facecast.codec.model import project, render
-from facecast.codec.warp import sample_frame
-from facecast.corpus import Corpus, iter_labelled_frames, open_corpus
-from facecast.evaluate import reconstruct
+from facecast.model.build import build_model
+from facecast.model.combined import project, render
+from facecast.model.warp import sample_frame
+from facecast.corpus.reader import Corpus, iter_labelled_frames, open_corpus
+from facecast.evaluation.reconstruct import reconstruct
 from facecast.plugins.reference import REGIONS
 
 

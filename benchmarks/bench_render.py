@@ -26,9 +26,9 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 
 from _common import CORPUS, OUT, median, need_corpus  # noqa: E402
-from facecast.codec import model as model_ops  # noqa: E402
-from facecast.codec.modelio import load_model  # noqa: E402
-from facecast.corpus import Corpus, iter_labelled_frames, open_corpus  # noqa: E402
+from facecast.model import combined as model_ops  # noqa: E402
+from facecast.model.modelio import load_model  # noqa: E402
+from facecast.corpus.reader import Corpus, iter_labelled_frames, open_corpus  # noqa: E402
 
 
 def main() -> None:

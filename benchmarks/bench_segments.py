@@ -8,7 +8,7 @@ prints one JSON object (also written to out/bench/segments.json):
 
 * face / mouth / eyes PSNR and the mouth sharpness ratio, whole against mam,
   unquantised, at equal parameter count, and at equal total rate (1, 2, 4 kbit/s
-  through the stand-in quantiser, ``facecast.segments_eval``);
+  through the stand-in quantiser, ``facecast.evaluation.segments``);
 * ``--sensitivity``: the segment weights' face-MSE per unit squared measured by
   rendering perturbations on training frames, against ``relative_sensitivities``;
 * ``--speed``: render() of the MAM model's whole face against render_with_segments,
@@ -41,7 +41,7 @@ def facecast(*args) -> None:
 
 
 def ensure_models(ref: str, clips: int = 100) -> tuple:
-    from facecast.codec.modelio import load_model
+    from facecast.model.modelio import load_model
 
     SEG.mkdir(parents=True, exist_ok=True)
     mam_path = SEG / f"mam-{ref}.fcm"
@@ -59,11 +59,11 @@ def ensure_models(ref: str, clips: int = 100) -> tuple:
 
 def sensitivity(model, corpus, n_clips: int = 3) -> dict:
     """Measured face-region MSE per unit² of segment weights, relative to c's, on training frames."""
-    from facecast.codec.model import project
-    from facecast.codec.segments import (is_open, relative_sensitivities, render_with_segments,
+    from facecast.model.combined import project
+    from facecast.model.segments import (is_open, relative_sensitivities, render_with_segments,
                                          segment_weights)
-    from facecast.corpus import Corpus, iter_labelled_frames
-    from facecast.evaluate import hull_mask
+    from facecast.corpus.reader import Corpus, iter_labelled_frames
+    from facecast.evaluation.reconstruct import hull_mask
 
     trained = set(model.meta["clips"])
     clips = tuple(c for c in corpus.clips if c.name in trained)[:n_clips]
@@ -106,10 +106,10 @@ def sensitivity(model, corpus, n_clips: int = 3) -> dict:
 
 
 def speed(model, corpus, frames: int = 100, passes: int = 5) -> dict:
-    from facecast.codec.model import project, render
-    from facecast.codec.segments import is_open, render_with_segments, segment_weights
-    from facecast.corpus import Corpus, iter_labelled_frames
-    from facecast.segments_eval import held_out_clips
+    from facecast.model.combined import project, render
+    from facecast.model.segments import is_open, render_with_segments, segment_weights
+    from facecast.corpus.reader import Corpus, iter_labelled_frames
+    from facecast.evaluation.segments import held_out_clips
 
     held = held_out_clips(model, corpus, 3)
     items = []
@@ -144,8 +144,8 @@ def main() -> int:
     p.add_argument("--frame-step", type=int, default=1, help="every k-th frame only")
     args = p.parse_args()
     need_corpus()
-    from facecast.corpus import open_corpus
-    from facecast.segments_eval import eval_segments, summary_rows
+    from facecast.corpus.reader import open_corpus
+    from facecast.evaluation.segments import eval_segments, summary_rows
 
     corpus = open_corpus(CORPUS)
     result = {"corpus": str(CORPUS), "references": {}}

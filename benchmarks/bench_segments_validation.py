@@ -55,9 +55,9 @@ def main() -> int:
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     args = p.parse_args()
     need_corpus(args.corpus)
-    from facecast.codec.modelio import load_model
-    from facecast.corpus import open_corpus
-    from facecast.segments_eval import eval_segments_codec, summary_rows
+    from facecast.model.modelio import load_model
+    from facecast.corpus.reader import open_corpus
+    from facecast.evaluation.segments import eval_segments_codec, summary_rows
 
     VAL.mkdir(parents=True, exist_ok=True)
     corpus = open_corpus(args.corpus)

@@ -37,10 +37,10 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from _common import CORPUS, OUT, ROOT, need_corpus  # noqa: E402
-from facecast.codec.build import build_model  # noqa: E402
-from facecast.codec.modelio import load_model, save_model  # noqa: E402
-from facecast.codec.pointsets import point_set  # noqa: E402
-from facecast.corpus import Corpus, open_corpus  # noqa: E402
+from facecast.model.build import build_model  # noqa: E402
+from facecast.model.modelio import load_model, save_model  # noqa: E402
+from facecast.model.pointsets import point_set  # noqa: E402
+from facecast.corpus.reader import Corpus, open_corpus  # noqa: E402
 from facecast.speech.align import align_corpus  # noqa: E402
 from facecast.speech.inventory import build_inventory, save_inventory  # noqa: E402
 from facecast.speech.lipcheck import bilabial_shares  # noqa: E402

@@ -17,8 +17,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from _common import CORPUS, ROOT  # noqa: E402
-from facecast.codec.modelio import load_model  # noqa: E402
-from facecast.corpus import open_corpus  # noqa: E402
+from facecast.model.modelio import load_model  # noqa: E402
+from facecast.corpus.reader import open_corpus  # noqa: E402
 from facecast.speech.inventory import load_inventory  # noqa: E402
 from facecast.speech.measures import pearson  # noqa: E402
 from facecast.speech.synth import UnitIndex, select_units, concatenate  # noqa: E402

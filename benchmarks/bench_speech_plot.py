@@ -26,8 +26,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from _common import CORPUS, OUT, ROOT  # noqa: E402
-from facecast.codec.modelio import load_model  # noqa: E402
-from facecast.corpus import open_corpus  # noqa: E402
+from facecast.model.modelio import load_model  # noqa: E402
+from facecast.corpus.reader import open_corpus  # noqa: E402
 from facecast.speech.inventory import load_inventory  # noqa: E402
 from facecast.speech.measures import pearson  # noqa: E402
 from facecast.speech.synth import UnitIndex  # noqa: E402

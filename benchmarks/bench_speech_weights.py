@@ -29,8 +29,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 from _common import CORPUS, OUT, ROOT  # noqa: E402
-from facecast.codec.modelio import load_model  # noqa: E402
-from facecast.corpus import Corpus, open_corpus  # noqa: E402
+from facecast.model.modelio import load_model  # noqa: E402
+from facecast.corpus.reader import Corpus, open_corpus  # noqa: E402
 from facecast.speech.inventory import load_inventory, subset  # noqa: E402
 from facecast.speech.synth import UnitIndex, Weights  # noqa: E402
 from facecast.speech.synth_eval import _Scores, recorded_base, speech_basis, trajectories  # noqa: E402

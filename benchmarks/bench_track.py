@@ -33,9 +33,9 @@ def main() -> int:
 
     cv2.setNumThreads(1)              # one core: no OpenCV worker threads either
 
-    from facecast.codec.build import build_model
-    from facecast.codec.modelio import load_model, save_model
-    from facecast.corpus import open_corpus, read_labelled_list
+    from facecast.model.build import build_model
+    from facecast.model.modelio import load_model, save_model
+    from facecast.corpus.reader import open_corpus, read_labelled_list
     from facecast.track.aam import FittingModel
     from facecast.track.appearance import fitting_appearance
     from facecast.track.evaluate import evaluate_tracking, held_out_clips

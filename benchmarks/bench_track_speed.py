@@ -36,9 +36,9 @@ def main() -> int:
     args = p.parse_args()
     root = need_corpus(args.corpus)
 
-    from facecast.codec.build import build_model
-    from facecast.codec.modelio import load_model, save_model
-    from facecast.corpus import iter_video, open_corpus, read_labelled_list
+    from facecast.model.build import build_model
+    from facecast.model.modelio import load_model, save_model
+    from facecast.corpus.reader import iter_video, open_corpus, read_labelled_list
     from facecast.track.aam import FittingModel, to_gray
     from facecast.track.appearance import fitting_appearance
     from facecast.track.evaluate import held_out_clips

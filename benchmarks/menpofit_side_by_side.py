@@ -47,9 +47,9 @@ def ensure_venv() -> Path:
 
 
 def labelled_model(corpus: Path, labels: Path):
-    from facecast.codec.build import build_model
-    from facecast.codec.modelio import load_model, save_model
-    from facecast.corpus import open_corpus, read_labelled_list
+    from facecast.model.build import build_model
+    from facecast.model.modelio import load_model, save_model
+    from facecast.corpus.reader import open_corpus, read_labelled_list
 
     path = OUT / "track-l50.fcm"
     if not path.exists():
@@ -59,7 +59,7 @@ def labelled_model(corpus: Path, labels: Path):
 
 
 def run_facecast(model, path, corpus, clips: int) -> dict:
-    from facecast.corpus import open_corpus
+    from facecast.corpus.reader import open_corpus
     from facecast.track.aam import FittingModel
     from facecast.track.appearance import fitting_appearance
     from facecast.track.evaluate import evaluate_tracking, held_out_clips

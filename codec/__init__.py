@@ -1,17 +1,17 @@
-"""The model-based codec: the combined model of a talker, its file format, and the bitstream.
+"""The bitstream codec: per-frame parameters in, packets out, and back (spec/bitstream.md).
 
-    from facecast.codec import load_model, plan_two_pass, encode_all, Decoder
+    from facecast.codec import plan_two_pass, encode_all, Decoder
+
+``bitstream`` (the stream header, packets, stream file and the reference decoder),
+``entropy`` (the range coder), ``quantise`` (the numbers both ends share),
+``encoder`` and ``ratecontrol`` (a target in kbit/s to components and steps).
 """
 
-from facecast.codec.bitstream import (Decoder, FrameParams, Packet, StreamHeader, read_stream,
-                                      split_stream, stream_bytes, write_stream)
-from facecast.codec.build import build_model
-from facecast.codec.encoder import Encoder, EncoderSettings, encode_all, frames_of
-from facecast.codec.model import Model, instance, project, render
-from facecast.codec.modelio import load_model, model_info, save_model
-from facecast.codec.ratecontrol import Sequence, plan_stream, plan_two_pass
+from facecast.lazy import lazy_exports
 
-__all__ = ["Decoder", "Encoder", "EncoderSettings", "FrameParams", "Model", "Packet", "Sequence",
-           "StreamHeader", "build_model", "encode_all", "frames_of", "instance", "load_model",
-           "model_info", "plan_stream", "plan_two_pass", "project", "read_stream", "render",
-           "save_model", "split_stream", "stream_bytes", "write_stream"]
+__all__, __getattr__ = lazy_exports(__name__, {
+    ".bitstream": ["Decoder", "FrameParams", "Packet", "StreamHeader", "read_stream", "split_stream",
+                   "stream_bytes", "write_stream"],
+    ".encoder": ["Encoder", "EncoderSettings", "encode_all", "frames_of"],
+    ".ratecontrol": ["Sequence", "plan_stream", "plan_two_pass"],
+})

@@ -92,7 +92,7 @@ def sensitivities(model, n_faces: int = 2, seed: int = 0) -> np.ndarray:
     random c at 0.7 of its standard deviations) rendered onto grey at the pose
     that places the reference shape at its own scale; each parameter moved by
     +-epsilon; the mean squared change over the face region (the landmarks' hull
-    shrunk by 3 px, as facecast.evaluate defines it) over epsilon**2.
+    shrunk by 3 px, as facecast.evaluation.reconstruct defines it) over epsilon**2.
 
     Pose moves are small (half a pixel for tx, ty; 1 % of the scale for a, b):
     on GRID this gives tx 27 and ty 46 per pixel**2, within 10 % of the same
@@ -106,9 +106,9 @@ def sensitivities(model, n_faces: int = 2, seed: int = 0) -> np.ndarray:
     key = f"{model.model_id}:{n_faces}:{seed}"
     if key in _SENSITIVITY_CACHE:
         return _SENSITIVITY_CACHE[key].copy()
-    from facecast.codec.model import render
-    from facecast.codec.procrustes import align_similarity
-    from facecast.evaluate import hull_mask
+    from facecast.model.combined import render
+    from facecast.model.procrustes import align_similarity
+    from facecast.evaluation.reconstruct import hull_mask
 
     pad = 8
     h, w = model.reference.size
@@ -201,7 +201,7 @@ def pose_statistics(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     poses = model.training_poses
     if poses is None or len(poses) < 2:
         # A model without them: a still face at the reference placement.
-        from facecast.codec.procrustes import align_similarity
+        from facecast.model.procrustes import align_similarity
         pose = align_similarity(model.mean_shape, model.reference.points)
         return pose, np.array([5.0, 5.0, 5.0, 5.0]), np.array([1.0, 1.0, 0.3, 0.3])
     refs = model.training_frames

@@ -1,3 +1,3 @@
-from facecast.cli import main
+from facecast.cli.main import main
 import sys
 sys.exit(main())

@@ -1,8 +1,10 @@
 """Playback and output: rebuilt frames to files, to pipes and to a live page."""
 
-from facecast.player.liveview import LiveView
-from facecast.player.mp4 import VideoWriteError, write_mp4
-from facecast.player.playback import Player
-from facecast.player.timeline import Timeline
+from facecast.lazy import lazy_exports
 
-__all__ = ["LiveView", "Player", "Timeline", "VideoWriteError", "write_mp4"]
+__all__, __getattr__ = lazy_exports(__name__, {
+    ".liveview": ["LiveView"],
+    ".mp4": ["VideoWriteError", "write_mp4"],
+    ".playback": ["Player"],
+    ".timeline": ["Timeline"],
+})

@@ -93,7 +93,7 @@ class Player:
     # ------------------------------------------------------------ the model
 
     def _model_for(self, header, info: dict):
-        from facecast.codec.compact import load_any_model
+        from facecast.model.compact import load_any_model
         model_id = header.model_id
         if self.model_path is not None:
             if self._held is None:
@@ -170,7 +170,7 @@ class Player:
         c = np.concatenate([vector[4:], np.zeros(model.t_combined - len(vector) + 4)])
         segments = self._segments_at(stream_time) if stream_time is not None and self._segments else ()
         if getattr(model, "segments", ()) and any(w is not None for w in segments):
-            from facecast.codec.segments import render_with_segments
+            from facecast.model.segments import render_with_segments
             weights = list(segments) + [None] * (len(model.segments) - len(segments))
             return render_with_segments(model, pose, c, weights[:len(model.segments)], self._background)
         return model.renderer.render(pose, c, self._background)
@@ -292,7 +292,7 @@ class Player:
         if self.model_path is not None and self._held is None:
             # The model the receiver holds is ready before it subscribes: joining costs
             # only the wait for the next HEADER and intra packet.
-            from facecast.codec.compact import load_any_model
+            from facecast.model.compact import load_any_model
             self._held = load_any_model(self.model_path)
             self._warm(self._held)
         sub = self._subscribe()

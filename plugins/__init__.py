@@ -1,7 +1,9 @@
 """Built-in plugins and the registries that find third-party ones."""
 
-from facecast.plugins.interpolation import Interpolator, interpolators
-from facecast.plugins.reference import ReferenceShape, reference_shapes
-from facecast.plugins.registry import Registry
+from facecast.lazy import lazy_exports
 
-__all__ = ["Interpolator", "Registry", "ReferenceShape", "interpolators", "reference_shapes"]
+__all__, __getattr__ = lazy_exports(__name__, {
+    ".interpolation": ["Interpolator", "interpolators"],
+    ".reference": ["ReferenceShape", "reference_shapes"],
+    ".registry": ["Registry"],
+})

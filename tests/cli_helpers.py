@@ -5,7 +5,7 @@ from __future__ import annotations
 
 def run_cli(argv, capsys):
     """``facecast argv`` in process: (exit code, stdout, stderr)."""
-    from facecast.cli import main
+    from facecast.cli.main import main
 
     try:
         code = main([str(a) for a in argv])

@@ -6,11 +6,11 @@ from pathlib import Path
 
 import pytest
 
-from facecast.codec.build import build_model
-from facecast.corpus import Corpus, open_corpus
+from facecast.model.build import build_model
+from facecast.corpus.reader import Corpus, open_corpus
 from facecast.plugins.reference import ReferenceShape
 from facecast.plugins.registry import Registry
-from facecast.synthetic import write_synthetic_corpus
+from facecast.corpus.synthetic import write_synthetic_corpus
 
 # Real data, read in place (never copied): ../shared/data/grid-s1 beside the checkout.
 GRID_ROOT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "grid-s1"

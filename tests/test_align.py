@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from facecast.corpus import Corpus, Word, open_corpus, read_alignment
+from facecast.corpus.reader import Corpus, Word, open_corpus, read_alignment
 from facecast.errors import CorpusError
 from facecast.speech import hmm
 from facecast.speech.audio import HOP_SECONDS, deltas, mfcc
@@ -175,7 +175,7 @@ def test_phone_hmms_round_trip_and_a_bad_file_is_named(tmp_path):
 def test_new_sentences_align_with_the_hmms_of_the_talkers_corpus(tmp_path, capsys):
     """Saved HMMs align other clips exactly as the training run would have; a phone they
     never saw is an error naming the word, before anything is written."""
-    from facecast.cli import main
+    from facecast.cli.main import main
     from facecast.speech.align import align_corpus
 
     corpus = open_corpus(GRID, clips=8)

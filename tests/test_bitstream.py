@@ -346,7 +346,7 @@ run = run_cli    # facecast ARGV in process: (exit code, stdout, stderr)
 @pytest.fixture(scope="module")
 def trained_model(build, tmp_path_factory):
     """A model of the first three synthetic clips, saved (streams name it by its id)."""
-    from facecast.codec.modelio import save_model
+    from facecast.model.modelio import save_model
     path = tmp_path_factory.mktemp("codec-cli") / "talker.fcm"
     save_model(build(0.95), path)
     return path
@@ -393,9 +393,9 @@ def test_eval_codec_command(trained_model, synthetic_root, capsys):
 
 
 def test_the_codec_model_is_small_and_renders_the_same(trained_model, tmp_path):
-    from facecast.codec.compact import load_any_model, save_compact
-    from facecast.codec.model import render
-    from facecast.codec.modelio import load_model
+    from facecast.model.compact import load_any_model, save_compact
+    from facecast.model.combined import render
+    from facecast.model.modelio import load_model
     full = load_model(trained_model)
     path = tmp_path / "codec.fcm"
     model_id = save_compact(full, path)
@@ -412,7 +412,7 @@ def test_the_codec_model_is_small_and_renders_the_same(trained_model, tmp_path):
 
 
 def test_compact_command_writes_a_codec_model_that_encodes(trained_model, tmp_path, capsys):
-    from facecast.codec.compact import load_any_model
+    from facecast.model.compact import load_any_model
     out = tmp_path / "codec.fcm"
     code, _, err = run(["compact", trained_model, "-o", out, "--components", 3], capsys)
     assert code == 0, err

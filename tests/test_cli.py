@@ -11,8 +11,8 @@ import sys
 import av
 import pytest
 
-from facecast.cli import main
-from facecast.codec.modelfile import model_id_of
+from facecast.cli.main import main
+from facecast.model.modelfile import model_id_of
 from cli_helpers import run_cli
 
 INFO_KEYS = {"n_train", "n_landmarks", "n_pixels", "t_shape", "t_appearance", "t_combined",

@@ -1,4 +1,4 @@
-"""Tests of facecast.corpus on tiny corpora written into tmp_path, and on GRID s1 if present."""
+"""Tests of facecast.corpus.reader on tiny corpora written into tmp_path, and on GRID s1 if present."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import av
 import numpy as np
 import pytest
 
-from facecast.corpus import (
+from facecast.corpus.reader import (
     Clip, Corpus, FrameReport, Word, count_frames, iter_labelled_frames, iter_video,
     open_corpus, read_alignment, read_labelled_list, read_landmarks,
 )

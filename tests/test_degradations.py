@@ -149,7 +149,7 @@ def test_every_distance_grows_with_the_level_on_grid(name, grid_clip_view):
 def grid_clip_view():
     if not (GRID_ROOT / "video").is_dir():
         pytest.skip(f"corpus not found at {GRID_ROOT}")
-    from facecast.corpus import open_corpus
+    from facecast.corpus.reader import open_corpus
     from facecast.perceptual.movies import complete_clips
     clip = complete_clips(open_corpus(GRID_ROOT, clips=160))[-1]     # one the 100-clip models never saw
     return load_view(clip, max_frames=16)

@@ -8,14 +8,14 @@ import json
 import numpy as np
 import pytest
 
-from facecast import figure1 as F
-from facecast.codec.build import (collect_shapes, combined_pca, hull_area, make_reference,
+from facecast.evaluation import figure1 as F
+from facecast.model.build import (collect_shapes, combined_pca, hull_area, make_reference,
                                   sample_appearance, shape_weight_of)
-from facecast.codec.pca import modes_for, pca
-from facecast.codec.procrustes import apply_pose, generalised_procrustes
-from facecast.corpus import open_corpus
+from facecast.model.pca import modes_for, pca
+from facecast.model.procrustes import apply_pose, generalised_procrustes
+from facecast.corpus.reader import open_corpus
 from facecast.errors import ModelError
-from facecast.synthetic import write_synthetic_corpus
+from facecast.corpus.synthetic import write_synthetic_corpus
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from facecast.codec.modelio import save_model
+from facecast.model.modelio import save_model
 from facecast.net.loopback import encode, moving_params, running, source_of
 from facecast.net.publisher import Publisher
 from facecast.player.liveview import LiveView
@@ -55,7 +55,7 @@ def _decode_png(data: bytes) -> np.ndarray:
 def test_live_view_shows_a_moving_face_in_chromium(model, tmp_path):
     executable = _browser_or_skip()
     from playwright.sync_api import sync_playwright
-    from facecast.codec.compact import load_any_model
+    from facecast.model.compact import load_any_model
 
     model_path = tmp_path / "talker.fcm"
     save_model(model, model_path)

@@ -8,15 +8,15 @@ import cv2
 import numpy as np
 import pytest
 
-from facecast.codec.build import build_model
-from facecast.codec.model import check_c, check_landmarks, instance, project, render, shape_params
-from facecast.codec.modelfile import read_model_file, write_model_file
-from facecast.codec.modelio import load_model, model_info, save_model
-from facecast.codec.procrustes import apply_pose
-from facecast.codec.warp import sample_frame, signed_areas
-from facecast.corpus import Corpus, iter_labelled_frames, open_corpus
+from facecast.model.build import build_model
+from facecast.model.combined import check_c, check_landmarks, instance, project, render, shape_params
+from facecast.model.modelfile import read_model_file, write_model_file
+from facecast.model.modelio import load_model, model_info, save_model
+from facecast.model.procrustes import apply_pose
+from facecast.model.warp import sample_frame, signed_areas
+from facecast.corpus.reader import Corpus, iter_labelled_frames, open_corpus
 from facecast.errors import ModelError, ModelFileError
-from facecast.evaluate import LEFT_EYE, MOUTH, RIGHT_EYE, hull_mask, psnr_from_mse, reconstruct
+from facecast.evaluation.reconstruct import LEFT_EYE, MOUTH, RIGHT_EYE, hull_mask, psnr_from_mse, reconstruct
 
 # GRID s1, read in place beside the checkout (never copied into it).
 GRID_ROOT = Path(__file__).resolve().parents[1].parent / "shared/data/grid-s1"
@@ -390,7 +390,7 @@ def test_grid_render_never_samples_off_the_texture():
     # outside the reference texture, painting black dots on the cheek (24 pixels in
     # these 750 frames with the canonical reference, which stretches the cheeks). A
     # black pixel where the original face is bright can only come from such a miss.
-    from facecast.corpus import iter_labelled_frames
+    from facecast.corpus.reader import iter_labelled_frames
 
     corpus = open_corpus(GRID_ROOT)
     model = build_model(Corpus(corpus.root, corpus.clips[:5]), reference="canonical",

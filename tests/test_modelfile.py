@@ -14,8 +14,8 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from facecast.codec import modelfile as mf
-from facecast.codec.modelfile import MAGIC, VERSION, model_id_of, read_model_file, write_model_file
+from facecast.model import modelfile as mf
+from facecast.model.modelfile import MAGIC, VERSION, model_id_of, read_model_file, write_model_file
 from facecast.errors import FacecastError, ModelFileError
 
 ALL_DTYPES = ["<f2", "<f4", "<f8", "<i4", "<i8", "<u1", "<u2"]

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import zmq
 
-from facecast.codec.modelio import save_model
+from facecast.model.modelio import save_model
 from facecast.net import wire
 from facecast.net.loopback import encode, moving_params, reference_decode, running, source_of
 from facecast.net.models import ModelCache, ModelFetchError, fetch_model
@@ -49,7 +49,7 @@ def model_file(model, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def loaded(model_file):
-    from facecast.codec.compact import load_any_model
+    from facecast.model.compact import load_any_model
     return load_any_model(model_file)
 
 

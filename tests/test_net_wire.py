@@ -21,7 +21,7 @@ frames_strategy = st.lists(st.binary(max_size=80), min_size=0, max_size=4)
 
 @pytest.fixture(scope="module")
 def model_file_bytes(model, tmp_path_factory):
-    from facecast.codec.modelio import save_model
+    from facecast.model.modelio import save_model
     path = tmp_path_factory.mktemp("wire-model") / "m.fcm"
     model_id = save_model(model, path)
     return path.read_bytes(), model_id, path
@@ -29,7 +29,7 @@ def model_file_bytes(model, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def loaded(model_file_bytes):
-    from facecast.codec.compact import load_any_model
+    from facecast.model.compact import load_any_model
     return load_any_model(model_file_bytes[2])
 
 

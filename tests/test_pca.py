@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.linalg import subspace_angles
 
-from facecast.codec.pca import modes_for, pca, pca_exact, pca_gram, pca_randomized
+from facecast.model.pca import modes_for, pca, pca_exact, pca_gram, pca_randomized
 from facecast.errors import ModelError
 
 METHODS = ["exact", "gram", "randomized"]

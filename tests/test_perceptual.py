@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from facecast.cli import main
-from facecast.codec.build import build_model
+from facecast.cli.main import main
+from facecast.model.build import build_model
 from facecast.perceptual import store
 from facecast.perceptual.measures import MEASURES, Masks, as_score, distances, ssim_map
 from facecast.perceptual.media import prepare_media, write_strip
@@ -110,7 +110,7 @@ def test_more_parameters_rebuild_the_clip_better(full_model, held_out_corpus):
 
 
 def test_codec_movies_keep_the_rate(full_model, held_out_corpus, tmp_path):
-    from facecast.codec.modelio import load_model, save_model
+    from facecast.model.modelio import load_model, save_model
 
     save_model(full_model, tmp_path / "m.fcm")             # a stream names its model by its id
     model = load_model(tmp_path / "m.fcm")
@@ -181,7 +181,7 @@ def test_a_database_of_another_study_is_refused(tmp_path):
 
 @pytest.fixture(scope="module")
 def served(tmp_path_factory, full_model, synthetic_root):
-    from facecast.corpus import open_corpus
+    from facecast.corpus.reader import open_corpus
 
     root = tmp_path_factory.mktemp("perceptual-api")
     specs = parse_tests(["t1", "t2"], full_model)
@@ -313,7 +313,7 @@ def test_the_observer_finds_a_degraded_original_at_its_own_level(held_out_corpus
 
 
 def test_the_objective_command_writes_its_figure(full_model, synthetic_root, tmp_path):
-    from facecast.codec.modelio import save_model
+    from facecast.model.modelio import save_model
 
     save_model(full_model, tmp_path / "m.fcm")
     out = tmp_path / "obj"
@@ -332,7 +332,7 @@ def test_the_objective_command_writes_its_figure(full_model, synthetic_root, tmp
 
 
 def test_bad_arguments_are_one_line_errors(full_model, synthetic_root, tmp_path, capsys):
-    from facecast.codec.modelio import save_model
+    from facecast.model.modelio import save_model
 
     save_model(full_model, tmp_path / "m.fcm")
     assert main(["perceptual", "objective", str(tmp_path / "m.fcm"), str(synthetic_root), "-o",

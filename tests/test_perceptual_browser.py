@@ -42,7 +42,7 @@ def study(tmp_path_factory, full_model, synthetic_root):
                              "variance_share": variance_share(model, int(s.value))} for s in specs],
                      {"model_id": model.model_id})
     conn.close()
-    from facecast.corpus import open_corpus
+    from facecast.corpus.reader import open_corpus
     corpus = open_corpus(synthetic_root)
     names = ["gaussian_blur", "temporal_warp"]
     catalogue = prepare_media(model, corpus, specs, names, root / "media", n_clips=1,

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from facecast.codec.bitstream import write_stream
-from facecast.codec.modelio import save_model
+from facecast.model.modelio import save_model
 from facecast.net.loopback import encode, moving_params
 from facecast.player.timeline import Timeline
 from facecast.plugins.interpolation import interpolators
@@ -99,7 +99,7 @@ def test_a_new_session_reanchors_without_a_jump_in_output_frames():
 
 @pytest.fixture(scope="module")
 def served(model, tmp_path_factory):
-    from facecast.codec.compact import load_any_model
+    from facecast.model.compact import load_any_model
     folder = tmp_path_factory.mktemp("player-cli")
     model_path = folder / "talker.fcm"
     save_model(model, model_path)
@@ -122,7 +122,7 @@ def served(model, tmp_path_factory):
 
 def _main(args, folder) -> int:
     """``facecast play ...`` in this process (no interpreter start-up)."""
-    from facecast.cli import main
+    from facecast.cli.main import main
     return main(["play", "--cache", str(folder / "cache"), "--speed", "4", *args])
 
 

@@ -10,9 +10,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from facecast.codec.build import hull_area, make_reference
-from facecast.codec.procrustes import generalised_procrustes
-from facecast.codec.warp import signed_areas, triangulate
+from facecast.model.build import hull_area, make_reference
+from facecast.model.procrustes import generalised_procrustes
+from facecast.model.warp import signed_areas, triangulate
 from facecast.errors import PluginError
 from facecast.plugins import registry as registry_module
 from facecast.plugins.reference import (
@@ -23,7 +23,7 @@ from facecast.plugins.reference import (
     reference_shapes,
 )
 from facecast.plugins.registry import Registry
-from facecast.synthetic import talker_shape
+from facecast.corpus.synthetic import talker_shape
 
 
 @dataclass(frozen=True)
@@ -170,8 +170,8 @@ def test_entry_point_that_fails_to_import_is_named(monkeypatch, fresh_registry, 
 
 def test_an_entry_point_plugin_builds_a_model(monkeypatch, plugin_module, train_corpus):
     """End to end: a third-party reference found by entry point is used by the builder."""
-    from facecast.codec import build as build_module
-    from facecast.codec.build import build_model
+    from facecast.model import build as build_module
+    from facecast.model.build import build_model
 
     registry = Registry("reference shape", ReferenceShape, "facecast.reference_shapes")
     for plugin in reference_shapes:

@@ -7,13 +7,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from facecast.cli import main
-from facecast.codec.build import build_model, centre_clips
-from facecast.codec.model import project
-from facecast.codec.modelio import load_model, model_info, save_model
-from facecast.codec.pointsets import full_scheme, model_landmarks, point_set, take_points
-from facecast.codec.warp import sample_frame
-from facecast.corpus import iter_labelled_frames
+from facecast.cli.main import main
+from facecast.model.build import build_model, centre_clips
+from facecast.model.combined import project
+from facecast.model.modelio import load_model, model_info, save_model
+from facecast.model.pointsets import full_scheme, model_landmarks, point_set, take_points
+from facecast.model.warp import sample_frame
+from facecast.corpus.reader import iter_labelled_frames
 from facecast.errors import FacecastError, ModelError
 
 MOUTH = point_set("mouth")

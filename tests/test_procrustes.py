@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from facecast.codec.procrustes import (
+from facecast.model.procrustes import (
     IDENTITY_POSE,
     align_similarity,
     align_similarity_batch,
@@ -19,7 +19,7 @@ from facecast.codec.procrustes import (
     invert_pose,
     normalise_shape,
 )
-from facecast.synthetic import pose_shape, talker_shape
+from facecast.corpus.synthetic import pose_shape, talker_shape
 
 SETTINGS = settings(max_examples=60, deadline=None)
 

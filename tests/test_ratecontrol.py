@@ -11,13 +11,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from facecast.codec.encoder import EncoderSettings, encode_all, stream_file_bytes
-from facecast.codec.model import project
-from facecast.codec.modelio import load_model, save_model
+from facecast.model.combined import project
+from facecast.model.modelio import load_model, save_model
 from facecast.codec.quantise import STEP_TABLE
 from facecast.codec.ratecontrol import (Sequence, allocate, distortion_weights, measure_sample,
                                         plan_stream, plan_two_pass, quantised_gaussian_bits,
                                         rd_bound, sensitivities, water_level, window_bytes)
-from facecast.corpus import iter_labelled_frames
+from facecast.corpus.reader import iter_labelled_frames
 
 
 @pytest.fixture(scope="module")

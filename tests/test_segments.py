@@ -7,21 +7,21 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from facecast.codec.build import build_model
-from facecast.codec.model import project, render
-from facecast.codec.modelfile import read_model_file, write_model_file
-from facecast.codec.modelio import load_model, save_model
-from facecast.codec.procrustes import apply_pose
-from facecast.codec.segments import (in_use, is_open, openness, relative_sensitivities, render_with_segments,
+from facecast.model.build import build_model
+from facecast.model.combined import project, render
+from facecast.model.modelfile import read_model_file, write_model_file
+from facecast.model.modelio import load_model, save_model
+from facecast.model.procrustes import apply_pose
+from facecast.model.segments import (in_use, is_open, openness, relative_sensitivities, render_with_segments,
                                      resolve_specs, segment_variances, segment_weights)
-from facecast.corpus import iter_labelled_frames
+from facecast.corpus.reader import iter_labelled_frames
 from facecast.errors import ModelError, ModelFileError, PluginError
-from facecast.evaluate import hull_mask
+from facecast.evaluation.reconstruct import hull_mask
 from facecast.plugins.registry import Registry
 from facecast.plugins.segments import (SegmentModel, SegmentSpec, landmark_rows, scaled_ring,
                                        segment_models)
-from facecast.segments_eval import Sharpness, _gradient, standin_plan, standin_quantise
-from facecast.synthetic import talker_shape
+from facecast.evaluation.segments import Sharpness, _gradient, standin_plan, standin_quantise
+from facecast.corpus.synthetic import talker_shape
 from cli_helpers import run_cli
 
 # The synthetic talker opens its mouth less often than GRID's: a threshold it crosses.
@@ -139,7 +139,7 @@ def test_openness_follows_the_mouth_and_the_eyes(mam):
 
 
 def test_sub_models_are_trained_on_open_frames_only(mam, train_corpus):
-    from facecast.codec.build import collect_shapes
+    from facecast.model.build import collect_shapes
 
     shapes = collect_shapes(train_corpus, progress=False).shapes
     for k, seg in enumerate(mam.segments):
@@ -198,9 +198,9 @@ def test_closed_mouth_is_the_complement_of_the_mouth_and_importance_scales_its_r
 def test_owned_mouth_pixels_are_left_to_the_segments(mam, train_corpus):
     """The mam's two mouth segments own the mouth: the whole-face appearance model holds
     it at its mean (no mode moves it), and the rest of the face is modelled as before."""
-    from facecast.codec.build import collect_shapes
-    from facecast.codec.procrustes import generalised_procrustes
-    from facecast.codec.segments import owned_pixel_weights
+    from facecast.model.build import collect_shapes
+    from facecast.model.procrustes import generalised_procrustes
+    from facecast.model.segments import owned_pixel_weights
 
     specs = resolve_specs("mam", SYN_PARAMS, 68)[0]
     assert [s.owns for s in specs] == [True, True, False, False]
@@ -220,9 +220,9 @@ def test_owned_mouth_pixels_are_left_to_the_segments(mam, train_corpus):
 
 
 def test_owning_a_region_some_frames_leave_uncovered_is_refused(train_corpus):
-    from facecast.codec.build import collect_shapes
-    from facecast.codec.procrustes import generalised_procrustes
-    from facecast.codec.segments import owned_pixel_weights
+    from facecast.model.build import collect_shapes
+    from facecast.model.procrustes import generalised_procrustes
+    from facecast.model.segments import owned_pixel_weights
 
     mouth = resolve_specs("mam", SYN_PARAMS, 68)[0][0]
     from dataclasses import replace
@@ -341,7 +341,7 @@ def test_variances_and_sensitivities_for_the_rate_control(mam):
     rel = relative_sensitivities(mam)
     assert [len(v) for v in variances] == [s.n_modes for s in mam.segments]
     assert all(np.all(np.diff(v) <= 0) and np.all(v > 0) for v in variances)
-    from facecast.codec.segments import C_SMOOTHING
+    from facecast.model.segments import C_SMOOTHING
 
     # per mode: the alpha-weighted share of a unit-norm mode, at most 1, over C_SMOOTHING
     assert [len(r) for r in rel] == [s.n_modes for s in mam.segments]
@@ -428,7 +428,7 @@ def test_eval_reconstruct_and_eval_codec_rebuild_a_mam_with_its_segments(mam, ma
     measure that forgot the segments would lose the mouth."""
     import json
 
-    from facecast.evaluate import ErrorPool
+    from facecast.evaluation.reconstruct import ErrorPool
 
     code, out, err = _run(["eval", "reconstruct", mam_file, synthetic_root, "--held-out", "--json", "-q"],
                           capsys)

@@ -9,8 +9,8 @@ import av
 import numpy as np
 import pytest
 
-from facecast.cli import main
-from facecast.codec.modelio import save_model
+from facecast.cli.main import main
+from facecast.model.modelio import save_model
 from facecast.params import load_params
 from facecast.speech.inventory import InventoryError, load_inventory, save_inventory, subset
 from facecast.speech.lexicon import UnknownWordError, text_to_phones
@@ -172,7 +172,7 @@ def test_say_unknown_word_is_a_clear_error(tmp_path, model_and_inventory, capsys
 
 def _even_textgrids(corpus, folder, phones=("B", "IH", "N", "L", "UW")):
     """Made-up phone alignments for the synthetic talker: silence, five phones, silence."""
-    from facecast.corpus import read_landmarks
+    from facecast.corpus.reader import read_landmarks
     from facecast.speech.textgrid import Interval, write_textgrid
 
     folder.mkdir()
@@ -193,7 +193,7 @@ def test_eval_synth_json_has_every_figure_and_skips_inventory_clips(tmp_path, mo
     _even_textgrids(synthetic_corpus, align)
     m_path = tmp_path / "m.fcm"
     save_model(model, m_path)
-    from facecast.codec.modelio import load_model
+    from facecast.model.modelio import load_model
     loaded = load_model(m_path)
     inv = build_inventory(loaded, train_corpus, align, cache=None, progress=False)
     i_path = tmp_path / "inv.npz"
@@ -218,7 +218,7 @@ def test_eval_synth_json_has_every_figure_and_skips_inventory_clips(tmp_path, mo
 
 
 def synthetic_corpus_width(corpus) -> int:
-    from facecast.corpus import iter_video
+    from facecast.corpus.reader import iter_video
     return next(iter(iter_video(corpus.clips[0]))).shape[1]
 
 
@@ -226,8 +226,8 @@ def test_eval_synth_of_a_mouth_model_measures_the_mouth_in_the_full_scheme(tmp_p
                                                                           synthetic_corpus, capsys):
     """A region model's rebuilt landmarks are measured at their corpus indices, and its
     side-by-side video draws the region into a still frame."""
-    from facecast.codec.build import build_model
-    from facecast.codec.pointsets import point_set
+    from facecast.model.build import build_model
+    from facecast.model.pointsets import point_set
     from facecast.speech.inventory import build_inventory
 
     model = build_model(train_corpus, points=point_set("mouth"), centre=True, progress=False)[0]
@@ -235,7 +235,7 @@ def test_eval_synth_of_a_mouth_model_measures_the_mouth_in_the_full_scheme(tmp_p
     _even_textgrids(synthetic_corpus, align)
     m_path, i_path = tmp_path / "m.fcm", tmp_path / "inv.npz"
     save_model(model, m_path)
-    from facecast.codec.modelio import load_model
+    from facecast.model.modelio import load_model
     save_inventory(build_inventory(load_model(m_path), train_corpus, align, cache=None, progress=False),
                    i_path)
     video = tmp_path / "sbs.mp4"
@@ -253,10 +253,10 @@ def test_eval_synth_of_a_mouth_model_measures_the_mouth_in_the_full_scheme(tmp_p
 
 def test_say_draws_a_mouth_model_over_a_whole_face_driven_by_the_same_units(tmp_path, train_corpus,
                                                                           synthetic_corpus, model, capsys):
-    from facecast.codec.build import build_model
-    from facecast.codec.modelio import load_model
-    from facecast.codec.pointsets import point_set
-    from facecast.corpus import Corpus, read_landmarks
+    from facecast.model.build import build_model
+    from facecast.model.modelio import load_model
+    from facecast.model.pointsets import point_set
+    from facecast.corpus.reader import Corpus, read_landmarks
     from facecast.speech.inventory import build_inventory
 
     align = tmp_path / "align"
@@ -295,7 +295,7 @@ def test_caches_follow_the_files_not_the_clip_names(tmp_path, model, synthetic_r
     projected and its audio analysed afresh, not served from the first corpus's cache."""
     import shutil
 
-    from facecast.corpus import open_corpus
+    from facecast.corpus.reader import open_corpus
     from facecast.speech.align import corpus_features
     from facecast.speech.tracks import corpus_tracks
 

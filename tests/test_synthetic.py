@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from facecast import synthetic as S
+from facecast.corpus import synthetic as S
 
 SIZE = (160, 128)
 

@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pytest
 
-from facecast.cli import main
-from facecast.codec.modelio import load_model, save_model
-from facecast.corpus import iter_video, read_landmarks
+from facecast.cli.main import main
+from facecast.model.modelio import load_model, save_model
+from facecast.corpus.reader import iter_video, read_landmarks
 from facecast.params import load_params
-from facecast.synthetic import render_face
+from facecast.corpus.synthetic import render_face
 from facecast.track.aam import FittingModel, to_gray
 from facecast.track.appearance import (appearance_path, corpus_appearance, extension_matrix,
                                        fitting_appearance, load_appearance)
@@ -136,7 +136,7 @@ def test_extension_ring_is_linear_in_the_landmarks(held_out):
 
 
 def test_cli_track_and_eval(model, synthetic_root, train_corpus, tmp_path, capsys):
-    from facecast.corpus import open_corpus
+    from facecast.corpus.reader import open_corpus
 
     path = tmp_path / "m.fcm"
     save_model(model, path)
@@ -167,7 +167,7 @@ def test_cli_errors_name_the_file(tmp_path, capsys):
 
 
 def test_bootstrap_on_the_synthetic_talker(synthetic_root, tmp_path):
-    from facecast.codec.modelio import load_model as load
+    from facecast.model.modelio import load_model as load
     from facecast.track.bootstrap import bootstrap
 
     labels = tmp_path / "labels.txt"

@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from facecast.codec.build import build_model
-from facecast.corpus import iter_video, open_corpus, read_labelled_list, read_landmarks
+from facecast.model.build import build_model
+from facecast.corpus.reader import iter_video, open_corpus, read_labelled_list, read_landmarks
 from facecast.track.aam import FittingModel
 from facecast.track.appearance import corpus_appearance
-from facecast.synthetic import synthetic_clip
+from facecast.corpus.synthetic import synthetic_clip
 from facecast.track.evaluate import nme
 from facecast.track.tracker import Tracker
 from facecast.track.video import track_frames

@@ -7,10 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from facecast.cli import main
-from facecast.corpus import read_landmarks
+from facecast.cli.main import main
+from facecast.corpus.reader import read_landmarks
 from facecast.errors import FacecastError
-from facecast.landmark_import import LandmarkImportError, import_landmarks, read_openface_csv
+from facecast.corpus.landmark_import import LandmarkImportError, import_landmarks, read_openface_csv
 
 
 def _pts_text(points: np.ndarray) -> str:

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from facecast.codec import warp
-from facecast.codec.warp import (
+from facecast.model import warp
+from facecast.model.warp import (
     barycentric,
     make_reference_frame,
     rasterise,
@@ -17,7 +17,7 @@ from facecast.codec.warp import (
     triangulate,
 )
 from facecast.errors import ModelError
-from facecast.synthetic import pose_shape, talker_shape
+from facecast.corpus.synthetic import pose_shape, talker_shape
 
 IMAGE_H, IMAGE_W = 128, 160
 

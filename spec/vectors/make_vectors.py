@@ -28,14 +28,14 @@ import dataclasses
 
 from facecast.codec.bitstream import (Decoder, FrameParams, SegmentCoding, StreamHeader,
                                       split_stream, stream_bytes)
-from facecast.codec.build import build_model
+from facecast.model.build import build_model
 from facecast.codec.encoder import encode_all, frames_of
-from facecast.codec.model import project
-from facecast.codec.modelio import load_model, save_model
+from facecast.model.combined import project
+from facecast.model.modelio import load_model, save_model
 from facecast.codec.ratecontrol import plan_stream, Sequence
-from facecast.corpus import iter_labelled_frames, open_corpus
+from facecast.corpus.reader import iter_labelled_frames, open_corpus
 from facecast.errors import BitstreamError
-from facecast.synthetic import write_synthetic_corpus
+from facecast.corpus.synthetic import write_synthetic_corpus
 
 HERE = Path(__file__).resolve().parent
 

@@ -1,0 +1,310 @@
+"""The codec's commands: ``facecast encode``, ``facecast decode`` and ``facecast eval codec``.
+
+``facecast/cli.py`` registers them: ``add_commands(subparsers)`` adds ``encode`` and
+``decode``; ``add_eval_codec(eval_subparsers)`` adds ``codec`` under ``eval``.
+
+A **parameter file** is an ``.npz`` (numpy's zip of ``.npy`` arrays, read with
+``allow_pickle=False``) holding ``pose`` (n, 4) float64 (a, b, tx, ty per frame),
+``c`` (n, t) float64 (the combined weights), ``fps`` (a float, or [num, den]) and,
+optionally, ``pts`` (n,) int64, strictly increasing frame indices (default 0..n-1).
+``facecast encode --save-params`` writes one from a corpus clip.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+from facecast.cli.main import _emit, _positive, number_in  # the CLI's argument checkers and printer
+from facecast.model.segments import owns_pixels
+from facecast.errors import ModelError
+from facecast.params import ParamFileError, read_params, write_params  # noqa: F401 (re-exported)
+
+
+_kbps = number_in(0.05, 1000, "kbit/s")
+
+
+def _frames_per_packet(text: str) -> int:
+    value = _positive(text)
+    if value > 16:
+        raise argparse.ArgumentTypeError(f"expected 1..16 frames per packet, got {text!r}")
+    return value
+
+
+_seconds = number_in(0, 60, "seconds", above_lo=True)
+
+
+def _input_params(model, path: Path, clip_name: str | None):
+    """(pose, c, fps, pts, duration in frames, name, clip params or None) from a parameter
+    file or a corpus folder's clip (whose frames a multi-segment model needs)."""
+    if path.is_dir():
+        from facecast.evaluation.codec import clip_params
+        from facecast.corpus.reader import Corpus, open_corpus
+        corpus = open_corpus(path)
+        clip = corpus.clip(clip_name) if clip_name else corpus.clips[0]
+        items = list(clip_params(model, Corpus(corpus.root, (clip,)),
+                                 keep_images=bool(getattr(model, "segments", ()))))
+        if not items:
+            raise ParamFileError(f"{clip.landmarks}: no frame with landmarks to encode")
+        seq = items[0].sequence
+        return seq.pose, seq.c, Fraction(25), seq.pts, seq.n_periods, clip.name, items[0]
+    pose, c, rate, pts = read_params(path)
+    return pose, c, rate, pts, int(pts[-1]) + 1, path.stem, None
+
+
+# ---------------------------------------------------------------- encode
+
+
+def cmd_encode(args) -> int:
+    from facecast.codec.bitstream import write_stream
+    from facecast.codec.encoder import encode_all
+    from facecast.model.compact import load_any_model as load_model
+    from facecast.codec.ratecontrol import Sequence, plan_stream, plan_two_pass, window_bytes
+
+    model = load_model(args.model)
+    pose, c, rate, pts, periods, name, item = _input_params(model, Path(args.input), args.clip)
+    segments = getattr(model, "segments", ())
+    if item is None and owns_pixels(model):
+        raise ModelError(f"{args.input}: a parameter file carries no segment weights, and this "
+                         "model's segments own the mouth (its whole-face part holds it at the "
+                         "mean); encode a corpus clip (--clip), whose frames give the weights, "
+                         "or use a whole-face model")
+    if args.save_params:
+        write_params(args.save_params, pose, c, rate, pts)
+    if segments and item is None:
+        print(f"facecast: warning: {args.input}: a parameter file carries no segment weights; "
+              "the segments are sent closed (encode a corpus clip to send them)", file=sys.stderr)
+    seq = Sequence(pose, c, pts, periods)
+    with_segments = bool(segments) and item is not None
+    if with_segments:
+        from facecast.model.segments import sequence_with_segments
+        seq = sequence_with_segments(model, seq, item.images, item.landmarks)
+    if args.one_pass:
+        settings, schedule = plan_stream(model, args.kbps, rate, intra_seconds=args.intra,
+                                         frames_per_packet=args.frames_per_packet), {}
+    else:
+        settings, schedule = plan_two_pass(model, args.kbps, seq, rate, intra_seconds=args.intra,
+                                           frames_per_packet=args.frames_per_packet)
+    encoder, packets = encode_all(settings, seq.frames(), schedule)
+    if with_segments:
+        # The segments code a residual on the render of the c the decoder holds: now
+        # that it is known, recompute them against it and encode again with the same plan.
+        decoded = {p: (r[:4], r[4:4 + settings.header.n_c]) for p, r in encoder.reconstructions.items()}
+        seq = sequence_with_segments(model, seq, item.images, item.landmarks, decoded)
+        encoder, packets = encode_all(settings, seq.frames(), schedule)
+    size = write_stream(args.output, settings.header, packets)
+    seconds = periods / float(rate)
+    summary = {"stream": str(args.output), "input": name, "frames": len(pose), "packets": len(packets),
+               "bytes": size, "header_bytes": encoder.header_bytes,
+               "kbps": round(8 * size / seconds / 1000, 4), "kbps_target": args.kbps,
+               "max_kbps_any_second": round(8 * max(window_bytes(
+                   encoder.header_bytes, packets, rate, encoder.header_time), default=0) / 1000, 4),
+               "n_c": settings.header.n_c, "t_combined": model.t_combined,
+               "dropped_frames": encoder.stats["dropped_frames"], "model_id": model.model_id}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{args.output}: {summary['frames']} frames of {name} in {size} bytes, "
+              f"{summary['kbps']} kbit/s (target {args.kbps}), {settings.header.n_c} of "
+              f"{model.t_combined} c components", file=sys.stderr)
+    return 0
+
+
+# ---------------------------------------------------------------- decode
+
+
+def _background(spec: str, size: tuple[int, int] | None) -> np.ndarray | None:
+    if spec == "grey":
+        return None if size is None else np.full((size[1], size[0], 3), 128, np.uint8)
+    import cv2
+    image = cv2.imread(spec, cv2.IMREAD_COLOR)
+    if image is None:
+        raise ParamFileError(f"{spec}: cannot read the background image")
+    image = np.ascontiguousarray(image[:, :, ::-1])
+    if size is not None:
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    return image
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH, e.g. 360x288, got {text!r}") from None
+    if not (16 <= w <= 4096 and 16 <= h <= 4096):
+        raise argparse.ArgumentTypeError(f"expected sizes in 16..4096, got {text!r}")
+    return w, h
+
+
+def decode_stream(model, path) -> tuple[object, list, list[str]]:
+    """(header, decoded frames in pts order, messages of rejected packets) of a stream file."""
+    from facecast.codec.bitstream import Decoder, read_stream
+    from facecast.errors import BitstreamError
+
+    header, packets = read_stream(path)
+    decoder = Decoder(header, model)
+    frames, problems = [], []
+    for k, data in enumerate(packets):
+        try:
+            frames += decoder.decode(data)
+        except BitstreamError as exc:
+            problems.append(f"packet {k}: {exc}")
+    return header, frames, problems
+
+
+def cmd_decode(args) -> int:
+    from facecast.model.compact import load_any_model as load_model
+    from facecast.player.mp4 import write_mp4
+
+    model = load_model(args.model)
+    header, frames, problems = decode_stream(model, args.stream)
+    for p in problems:
+        print(f"facecast: warning: {args.stream}: {p}", file=sys.stderr)
+    if not frames:
+        raise ParamFileError(f"{args.stream}: no frame could be decoded")
+    renderer = model.renderer
+    lms = [renderer.landmarks(f.pose, np.concatenate([f.c, np.zeros(model.t_combined - len(f.c))]))
+           for f in frames]
+    background = _background(args.background, args.size)
+    shift = np.zeros(2)
+    if background is None:
+        # No size given: a canvas around every decoded face, 16 px of margin.
+        allpts = np.concatenate(lms)
+        lo, hi = np.floor(allpts.min(axis=0)) - 16, np.ceil(allpts.max(axis=0)) + 16
+        w, h = (int(v) + (int(v) % 2) for v in (hi - lo))
+        background = np.full((h, w, 3), 128, np.uint8)
+        shift = -lo
+
+    def rendered():
+        from facecast.model.combined import render
+        segments = getattr(model, "segments", ())
+        last, previous_pts = None, None
+        for f in frames:
+            if previous_pts is not None:
+                for _ in range(f.pts - previous_pts - 1):   # hold the last frame over gaps
+                    yield last
+            pose = np.array(f.pose, dtype=np.float64)
+            pose[2:] += shift
+            if segments and any(w is not None for w in f.segments):
+                from facecast.model.segments import render_with_segments
+                weights = list(f.segments) + [None] * (len(segments) - len(f.segments))
+                c_full = np.concatenate([f.c, np.zeros(model.t_combined - len(f.c))])
+                last = render_with_segments(model, pose, c_full, weights, background)
+            else:
+                last = render(model, pose, f.c, background)
+            previous_pts = f.pts
+            yield last
+
+    n = write_mp4(args.output, rendered(), fps=float(header.rate))
+    print(f"{args.output}: {n} frames at {float(header.rate):g} fps, {len(frames)} decoded, "
+          f"{len(problems)} packets rejected", file=sys.stderr)
+    return 0
+
+
+# ---------------------------------------------------------------- eval codec
+
+
+def cmd_eval_codec(args) -> int:
+    from facecast.model.compact import load_any_model as load_model
+    from facecast.evaluation.codec import eval_codec, training_sample
+    from facecast.corpus.reader import open_corpus
+
+    model = load_model(args.model)
+    corpus = open_corpus(args.corpus)
+    fitting = None
+    if args.track:
+        from facecast.cli.track import _fitting
+        fitting = _fitting(model, args.model, corpus, progress=not args.quiet)
+    sample = training_sample(model, corpus, args.training_clips) if args.plan == "training" else None
+    result = eval_codec(model, corpus, args.kbps, held_out=not args.all_clips, clips=args.clips,
+                        plan=args.plan, training_sample=sample, intra_seconds=args.intra,
+                        frames_per_packet=args.frames_per_packet, progress=not args.quiet,
+                        fitting=fitting)
+    _emit(result, args.json)
+    return 0
+
+
+# ---------------------------------------------------------------- registration
+
+
+def _stream_options(p) -> None:
+    p.add_argument("--kbps", type=_kbps, required=True, help="target rate in kbit/s, headers included")
+    p.add_argument("--intra", type=_seconds, default=0.5,
+                   help="seconds between intra frames, where a late receiver can start (default 0.5)")
+    p.add_argument("--frames-per-packet", type=_frames_per_packet, default=None,
+                   help="1..16; default one packet per intra period (latency = its length)")
+
+
+def cmd_compact(args) -> int:
+    import os
+
+    from facecast.model.compact import save_compact
+    from facecast.model.modelio import load_model
+
+    model_id = save_compact(load_model(args.model), args.output, args.components)
+    print(f"{args.output}: codec model {model_id}, {os.path.getsize(args.output):,} bytes, "
+          f"from {args.model}", file=sys.stderr)
+    return 0
+
+
+def add_commands(subparsers) -> None:
+    """Register ``encode``, ``decode`` and ``compact`` on the top-level subparsers."""
+    p = subparsers.add_parser("compact", help="write the codec model of a model file (float16 folded "
+                                              "basis, under 4 MB) for senders and receivers")
+    p.add_argument("model", help="a full model file (facecast build)")
+    p.add_argument("-o", "--output", required=True, help="codec model file to write")
+    p.add_argument("--components", type=_positive, default=None,
+                   help="keep only the first N combined parameters (default all)")
+    p.set_defaults(func=cmd_compact)
+
+    p = subparsers.add_parser("encode", help="encode parameters (a corpus clip or a parameter file) "
+                                             "into a stream file")
+    p.add_argument("model", help="a model file, or a codec model (facecast compact)")
+    p.add_argument("input", help="a corpus folder (its landmarks give the parameters) or a .npz "
+                                 "parameter file (pose, c, fps[, pts])")
+    p.add_argument("-o", "--output", required=True, help="stream file to write (.fcs)")
+    _stream_options(p)
+    p.add_argument("--clip", default=None,
+                   help="which clip of a corpus folder (default: the first; taken as 25 fps, as GRID)")
+    p.add_argument("--one-pass", action="store_true",
+                   help="plan from the model alone and limit the rate packet by packet, as a live "
+                        "encoder must (default: two-pass, planned from the input itself)")
+    p.add_argument("--save-params", default=None, help="also write the parameters encoded, as .npz")
+    p.add_argument("--json", action="store_true", help="print a JSON summary")
+    p.set_defaults(func=cmd_encode)
+
+    p = subparsers.add_parser("decode", help="decode a stream file and render it to an mp4")
+    p.add_argument("model")
+    p.add_argument("stream")
+    p.add_argument("-o", "--output", required=True, help="mp4 to write")
+    p.add_argument("--background", default="grey",
+                   help="'grey' (flat 128, the default) or an image file to render the face onto")
+    p.add_argument("--size", type=_size, default=None,
+                   help="frame size WxH in the stream's coordinates (e.g. 360x288 for GRID); default: "
+                        "a crop around the decoded faces, or the background image's size")
+    p.set_defaults(func=cmd_decode)
+
+
+def add_eval_codec(eval_subparsers) -> None:
+    """Register ``codec`` under ``facecast eval``."""
+    e = eval_subparsers.add_parser("codec", help="encode every held-out clip at a rate, decode, "
+                                                 "and measure rate and face PSNR")
+    e.add_argument("model")
+    e.add_argument("corpus")
+    _stream_options(e)
+    e.add_argument("--json", action="store_true", help="one JSON object")
+    e.add_argument("--clips", type=_positive, default=None, help="only the first N held-out clips")
+    e.add_argument("--all-clips", action="store_true", help="include the clips the model was trained on")
+    e.add_argument("--plan", choices=["two-pass", "training"], default="two-pass",
+                   help="two-pass: each clip planned from itself (default); training: one plan "
+                        "from training clips, live rate limiter")
+    e.add_argument("--training-clips", type=_positive, default=10,
+                   help="training clips for --plan training (default 10)")
+    e.add_argument("--track", action="store_true", help="track each clip's video (facecast track) instead of using its landmarks")
+    e.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    e.set_defaults(func=cmd_eval_codec)

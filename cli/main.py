@@ -1,0 +1,293 @@
+"""The ``facecast`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+
+from facecast.errors import FacecastError
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}")
+    return value
+
+
+def _key_value(text: str) -> tuple[str, float]:
+    key, sep, value = text.partition("=")
+    try:
+        if not sep or not key:
+            raise ValueError
+        return key, float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected KEY=NUMBER, got {text!r}") from None
+
+
+def number_in(lo: float, hi: float, what: str, kind: type = float, above_lo: bool = False):
+    """An argparse type: a ``kind`` number in [lo, hi] (``above_lo``: in (lo, hi]), whose
+    error names ``what`` and the range. One checker for every numeric option of the CLI."""
+    interval = f"{'(' if above_lo else '['}{lo:g}, {hi:g}]"
+
+    def check(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not ((lo < value) if above_lo else (lo <= value)) or not value <= hi:
+            raise argparse.ArgumentTypeError(f"expected {what} in {interval}, got {text!r}")
+        return value
+
+    check.__name__ = what.replace(" ", "_")          # argparse names the type in its errors
+    return check
+
+
+_fraction = number_in(0, 1, "a number", above_lo=True)
+
+
+def json_safe(value):
+    """``value`` with every non-finite float replaced by None: JSON has no Infinity or NaN
+    (RFC 8259). A region no rendering touched, such as the eyes of a ``--points mouth``
+    model, has zero error and so no PSNR."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
+def _emit(result: dict, as_json: bool) -> None:
+    """Print ``result`` as one JSON object, or as aligned ``key: value`` lines."""
+    if as_json:
+        print(json.dumps(json_safe(result), allow_nan=False))
+        return
+    width = max(len(k) for k in result)
+    for key, value in result.items():
+        print(f"{key:>{width}}: {value}")
+
+
+def cmd_build(args) -> int:
+    from facecast.model.build import build_model
+    from facecast.model.modelio import save_model
+    from facecast.model.pointsets import point_set
+    from facecast.corpus.reader import open_corpus
+
+    params = {"enlarge": args.enlarge} if args.enlarge is not None else None
+    points = point_set(args.points)
+    corpus = open_corpus(args.corpus, clips=args.clips)
+    frames = None
+    if args.labels is not None:
+        from facecast.corpus.reader import read_labelled_list
+        frames = read_labelled_list(args.labels)
+    model, report = build_model(corpus, variance=args.variance, count=args.count,
+                                reference=args.reference, reference_params=params,
+                                sub_variance=args.sub_variance, pca_method=args.pca,
+                                progress=not args.quiet, frames=frames,
+                                segments=args.segments, segment_params=dict(args.segment_param or []),
+                                points=points, centre=args.centre_clips)
+    model_id = save_model(model, args.output)
+    segments = "".join(f", {s.name} {s.n_modes} modes ({s.n_open} open frames)"
+                       for s in model.segments)
+    print(f"{args.output}: model {model_id}, {report.summary()}, t_shape {model.t_shape}, "
+          f"t_appearance {model.t_appearance}, t_combined {model.t_combined}, "
+          f"{model.reference.n_pixels} pixels{segments}", file=sys.stderr)
+    return 0
+
+
+def cmd_info(args) -> int:
+    from facecast.model.modelio import load_model, model_info
+
+    _emit(model_info(load_model(args.model)), args.json)
+    return 0
+
+
+def cmd_eval_reconstruct(args) -> int:
+    from facecast.model.modelio import load_model
+    from facecast.corpus.reader import open_corpus
+    from facecast.evaluation.reconstruct import reconstruct
+
+    model = load_model(args.model)
+    corpus = open_corpus(args.corpus, clips=args.clips)
+    _emit(reconstruct(model, corpus, progress=not args.quiet, held_out=args.held_out), args.json)
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from facecast.cli.demo import run_demo
+
+    result = run_demo(args.output, args.corpus, train_clips=args.train_clips,
+                      variance=args.variance, progress=not args.quiet,
+                      synthetic=args.synthetic)
+    print(f"wrote {result['video']} (original | reconstruction), {result['frames']} frames of "
+          f"held-out clip {result['held_out_clip']}, model of {result['train_frames']} frames, "
+          f"t = {result['t_combined']} parameters")
+    print(f"PSNR: face {result['psnr_db']} dB, mouth {result['mouth_psnr_db']} dB, "
+          f"eyes {result['eyes_psnr_db']} dB")
+    return 0
+
+
+def cmd_figure1(args) -> int:
+    from facecast.evaluation.figure1 import run_figure1
+
+    run_figure1(args.corpus, args.output, sizes=args.sizes, repeats=args.repeats,
+                seed=args.seed, progress=not args.quiet)
+    return 0
+
+
+def cmd_figure4(args) -> int:
+    from facecast.model.modelio import load_model
+    from facecast.corpus.reader import open_corpus
+    from facecast.evaluation.figure4 import figure4
+
+    whole = None if args.whole_model is None else load_model(args.whole_model)
+    info = figure4(load_model(args.model), open_corpus(args.corpus), args.output, args.kbps,
+                   args.clip, args.frame, whole_model=whole)
+    print(f"wrote {info['output']}: clip {info['clip']} frame {info['frame']}", file=sys.stderr)
+    return 0
+
+
+def cmd_synthetic(args) -> int:
+    from facecast.corpus.synthetic import write_synthetic_corpus
+
+    root = write_synthetic_corpus(args.output, n_clips=args.clips, n_frames=args.frames,
+                                  progress=not args.quiet)
+    print(f"wrote a synthetic corpus of {args.clips} clips to {root}", file=sys.stderr)
+    return 0
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="facecast", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("build", help="build a combined model from a corpus")
+    p.add_argument("corpus", help="corpus folder with video/, landmarks/ (and align/)")
+    p.add_argument("-o", "--output", required=True, help="model file to write")
+    p.add_argument("--variance", type=_fraction, default=0.95,
+                   help="fraction of the combined variance kept (default 0.95)")
+    p.add_argument("--count", type=_positive, default=None,
+                   help="keep exactly this many combined parameters instead")
+    p.add_argument("--sub-variance", type=_fraction, default=None,
+                   help="fraction kept by the shape and appearance PCAs (default: --variance)")
+    p.add_argument("--reference", default="mean", help="reference-shape plugin: mean | canonical | ...")
+    p.add_argument("--enlarge", type=float, default=None,
+                   help="canonical reference: eye and mouth magnification (default 1.5)")
+    p.add_argument("--clips", type=_positive, default=None, help="use only the first N clips")
+    p.add_argument("--labels", default=None,
+                   help="build from only the (clip, frame) pairs listed in this file "
+                        "(the format of labelled-50.txt)")
+    p.add_argument("--pca", default="auto", choices=["auto", "gram", "randomized"],
+                   help="appearance PCA method (default auto)")
+    p.add_argument("--segments", default="whole",
+                   help="segment-model plugin: whole (none) | mam (mouth and eyes) | ...")
+    p.add_argument("--segment-param", type=_key_value, action="append", default=None,
+                   metavar="KEY=VALUE", help="a parameter of the segment model (repeatable)")
+    p.add_argument("--points", default="all",
+                   help="landmarks to model: all (the face) | mouth (nose base and lips, the "
+                        "speech model for synthesis)")
+    p.add_argument("--centre-clips", action="store_true",
+                   help="remove each clip's mean before the PCAs: model the variation inside "
+                        "recordings, not between them (for synthesis)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_build)
+
+    p = sub.add_parser("info", help="describe a model file")
+    p.add_argument("model")
+    p.add_argument("--json", action="store_true", help="one JSON object")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("eval", help="measure a model")
+    esub = p.add_subparsers(dest="what", required=True)
+    e = esub.add_parser("reconstruct", help="project and re-render every frame; PSNR by region")
+    e.add_argument("model")
+    e.add_argument("corpus")
+    e.add_argument("--json", action="store_true", help="one JSON object")
+    e.add_argument("--held-out", action="store_true", help="skip the clips the model was trained on")
+    e.add_argument("--clips", type=_positive, default=None, help="use only the first N clips")
+    e.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    e.set_defaults(func=cmd_eval_reconstruct)
+    from facecast.cli.codec import add_commands, add_eval_codec  # the codec's commands (issue 4)
+    add_eval_codec(esub)
+    from facecast.evaluation.segments import add_eval as add_eval_segments   # issue 6
+    add_eval_segments(esub)
+    # Each area adds its own commands from its own module (tracking, network, speech,
+    # perceptual test), so that the CLI is not one long file.
+    from facecast.cli import net, perceptual, speech, track
+    areas = (track, net, speech, perceptual)
+    for area in areas:
+        area.add_eval(esub)
+
+    p = sub.add_parser("demo", help="the main job: build, rebuild a held-out clip, write an mp4")
+    p.add_argument("--corpus", default=None,
+                   help="corpus folder (default ../shared/data/grid-s1, else a synthetic talker)")
+    p.add_argument("-o", "--output", default="out", help="output folder (default out/)")
+    p.add_argument("--synthetic", action="store_true", help="use the synthetic talker even if a corpus is found")
+    p.add_argument("--train-clips", type=_positive, default=20, help="clips to train on (default 20)")
+    p.add_argument("--variance", type=_fraction, default=0.95)
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("figure1", help="the design paper's Figure 1: parameters against training images")
+    p.add_argument("corpus")
+    p.add_argument("-o", "--output", required=True, help="folder for figure1.csv and figure1.png")
+    p.add_argument("--sizes", type=_positive, nargs="+", default=None,
+                   help="training-set sizes (default 50 100 200 500 1000 2000 5000 10000 all)")
+    p.add_argument("--repeats", type=_positive, default=20, help="random models per size (default 20)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_figure1)
+
+    p = sub.add_parser("figure4", help="the design paper's Figure 4: original, whole-face model and "
+                                       "multi-segment model, segments outlined")
+    p.add_argument("model", help="a model built with --segments mam (or another segment plugin)")
+    p.add_argument("corpus")
+    p.add_argument("-o", "--output", default="docs/figure4.png", help="PNG to write")
+    p.add_argument("--kbps", type=number_in(0.05, 1000, "kbit/s"), default=None,
+                   help="rebuild at this rate (stand-in quantiser; default unquantised)")
+    p.add_argument("--clip", default=None, help="clip to show (default: the first held-out clip)")
+    p.add_argument("--frame", type=number_in(0, 1e6, "a frame index", kind=int), default=None,
+                   help="frame to show (default: the widest-open mouth)")
+    p.add_argument("--whole-model", default=None,
+                   help="the whole-face model to show (same clips, no segments); needed when "
+                        "the segments own pixels, as the built-in mam's mouth does")
+    p.set_defaults(func=cmd_figure4)
+
+    p = sub.add_parser("synthetic", help="write the synthetic talker corpus")
+    p.add_argument("output")
+    p.add_argument("--clips", type=_positive, default=6)
+    p.add_argument("--frames", type=_positive, default=50)
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_synthetic)
+    add_commands(sub)
+    for area in areas:
+        area.add_commands(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = make_parser().parse_args(argv)
+    if args.command == "eval" and "numpy" not in sys.modules:
+        # fps is quoted for one thread (a decoder renders one stream per core);
+        # BLAS reads this only when numpy is first imported.
+        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, "1")
+    try:
+        return args.func(args)
+    except FacecastError as exc:
+        print(f"facecast: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("facecast: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,296 @@
+"""The broadcast commands: ``facecast serve``, ``facecast relay``, ``facecast play``, ``facecast keygen``.
+
+The wire is specified in spec/wire.md; the code is facecast/net/ (publisher,
+relay, receiver, model delivery) and player/ (jitter buffer, rendering, sinks,
+live view), with the interpolation plugins in plugins/interpolation.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from facecast.cli.main import _positive, number_in
+from facecast.cli.codec import _frames_per_packet, _kbps  # the codec's checks
+from facecast.cli.codec import _seconds as _intra
+
+
+_speed = number_in(0.1, 100, "a speed factor")
+
+
+_fps = number_in(1, 240, "frames per second")
+
+
+_port = number_in(0, 65535, "a TCP port (0: any free)", kind=int)
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
+    return value
+
+
+def _loss(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a loss rate, got {text!r}") from None
+    if not 0 <= value < 1:
+        raise argparse.ArgumentTypeError(f"expected a loss rate in [0, 1), got {text!r}")
+    return value
+
+
+class _StopOnSignals:
+    """SIGTERM and SIGINT set ``event`` (a clean stop: summaries printed, files closed) while in use."""
+
+    def __enter__(self) -> threading.Event:
+        self.event = threading.Event()
+        self.previous = {}
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                self.previous[sig] = signal.signal(sig, lambda signum, frame: self.event.set())
+            except ValueError:          # not the main thread
+                pass
+        return self.event
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+
+
+def _curve_options(p, server: bool, client: bool) -> None:
+    if server:
+        p.add_argument("--curve-secret", default=None,
+                       help="CURVE: this server's secret key file (facecast keygen); encrypts and "
+                            "authenticates what it binds")
+        p.add_argument("--curve-clients", default=None,
+                       help="CURVE: a folder of client public keys; only those may connect (default any)")
+    if client:
+        p.add_argument("--curve-server-key", default=None,
+                       help="CURVE: the public key file of the one server to accept")
+        p.add_argument("--curve-client-secret", default=None,
+                       help="CURVE: this client's own secret key file (default: a fresh key pair)")
+
+
+# ---------------------------------------------------------------- serve
+
+
+def cmd_serve(args) -> int:
+    from facecast.model.compact import load_any_model
+    from facecast.net.publisher import (VIDEO_SUFFIXES, Publisher, encoded_source, stream_source,
+                                        tracked_video_source)
+    from facecast.net.sockets import load_curve
+    from facecast.params import ParamFileError
+
+    model = load_any_model(args.model)
+    path = Path(args.input)
+    if not path.exists():
+        raise ParamFileError(f"{path}: no such file or folder")
+    if path.is_file() and path.read_bytes()[:4] == b"FCST":
+        source = stream_source(path, model)
+        if args.kbps is not None:
+            print(f"facecast: warning: {path} is a stream file, sent as encoded; --kbps ignored",
+                  file=sys.stderr)
+    elif path.suffix.lower() in VIDEO_SUFFIXES:
+        source = tracked_video_source(model, args.model, path, args.kbps or 2.0, args.intra,
+                                      args.frames_per_packet)
+    else:
+        if args.kbps is None:
+            raise ParamFileError(f"{path}: a parameter file or corpus clip is encoded here: give --kbps")
+        source = encoded_source(model, path, args.kbps, args.intra, args.frames_per_packet, args.clip,
+                                args.two_pass)
+    curve = load_curve(args.curve_secret, None, args.curve_clients)
+    pub = Publisher(args.model, args.bind, curve, args.model_bind)
+    print(json.dumps({"bound": pub.endpoint, "model_service": pub.model_endpoint,
+                      "model_id": pub.model_id, "session": pub.session, "source": source.name,
+                      "kbps": source.kbps, "periods": source.periods}), file=sys.stderr, flush=True)
+    try:
+        with _StopOnSignals() as stop:
+            stats = pub.run(source, loop=args.loop, speed=args.speed, stop=stop,
+                            warmup_s=args.warmup or 0.0)
+    finally:
+        pub.close()
+    if args.json:
+        print(json.dumps(stats))
+    return 0
+
+
+# ---------------------------------------------------------------- relay
+
+
+def cmd_relay(args) -> int:
+    from facecast.net.relay import Relay
+    from facecast.net.sockets import load_curve
+
+    upstream = load_curve(args.curve_client_secret, args.curve_server_key, None)
+    downstream = load_curve(args.curve_secret, None, args.curve_clients)
+    relay = Relay(args.connect, args.bind, args.cache, upstream, downstream, args.model_bind,
+                  args.model_endpoint, log=lambda text: print(f"facecast: {text}", file=sys.stderr))
+    print(json.dumps({"bound": relay.endpoint, "model_service": relay.model_endpoint,
+                      "upstream": args.connect}), file=sys.stderr, flush=True)
+    try:
+        with _StopOnSignals() as stop:
+            stats = relay.run(stop)
+    finally:
+        relay.close()
+    if args.json:
+        print(json.dumps(stats))
+    return 0
+
+
+# ---------------------------------------------------------------- play
+
+
+def cmd_play(args) -> int:
+    from facecast.net.receiver import LossModel
+    from facecast.net.sockets import load_curve
+    from facecast.player.playback import Player
+    from facecast.player.sinks import Mp4Sink, RawSink, ViewSink
+
+    curve = load_curve(args.curve_client_secret, args.curve_server_key, None)
+    loss = LossModel(args.simulate_loss, args.loss_burst, args.loss_seed) if args.simulate_loss else None
+    sinks, view = [], None
+    raw_out = args.output == "-"
+    player = Player(args.connect, args.model, args.cache, args.interp, args.jitter, args.fps,
+                    args.size, curve, args.model_endpoint, loss, args.speed)
+    if args.output and not raw_out:
+        sinks.append(Mp4Sink(args.output, lambda: player.timeline.out_fps))
+    if raw_out:
+        sinks.append(RawSink())
+    if args.view is not None:
+        from facecast.player.liveview import LiveView
+        view = LiveView(args.view)
+        sinks.append(ViewSink(view))
+        print(f"facecast: live view at {view.url}", file=sys.stderr, flush=True)
+    player.sinks = sinks
+    try:
+        with _StopOnSignals() as stop:
+            result = player.run(frames=args.frames, timeout_s=args.timeout, stop=stop)
+    finally:
+        errors = []
+        for sink in sinks:
+            try:
+                sink.close()
+            except Exception as exc:        # noqa: BLE001 (reported below, after every sink closed)
+                errors.append(exc)
+        if view is not None:
+            view.close()
+    if errors:
+        raise errors[0]
+    if args.output and not raw_out and result["frames"]:
+        result["output"] = args.output
+    if player.last_frame is not None:
+        h, w = player.last_frame.shape[:2]
+        result["size"] = [w, h]
+    text = json.dumps(result)
+    if args.json:
+        print(text, file=sys.stderr if raw_out else sys.stdout)
+    else:
+        print(f"facecast: {result['frames']} frames, {result['lost_packets']} packets lost, "
+              f"{result['concealed_frames']} concealed, latency p50 {result['latency_ms_p50']} ms",
+              file=sys.stderr)
+    if result["frames"] == 0:
+        from facecast.net.sockets import NetError
+        raise NetError(f"{args.connect}: no frame received"
+                       + (f" ({player.receiver.last_error})" if player.receiver.last_error else ""))
+    return 0
+
+
+# ---------------------------------------------------------------- keygen
+
+
+def cmd_keygen(args) -> int:
+    import zmq.auth
+    folder = Path(args.folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    public, secret = zmq.auth.create_certificates(str(folder), args.name)
+    print(json.dumps({"public": public, "secret": secret}))
+    return 0
+
+
+def _size(text: str):
+    from facecast.cli.codec import _size as size
+    return size(text)
+
+
+def add_commands(subparsers) -> None:
+    """Add ``serve``, ``relay``, ``play`` and ``keygen``."""
+    p = subparsers.add_parser("serve", help="broadcast a stream in real time on a ZeroMQ PUB socket")
+    p.add_argument("model", help="the model file the stream is for (served to receivers that lack it)")
+    p.add_argument("input", help="a stream file (.fcs), a parameter file (.npz) or a corpus folder "
+                                 "(encoded here at --kbps); a video once the tracker exists")
+    p.add_argument("--bind", required=True, help="endpoint to bind, e.g. tcp://127.0.0.1:5555 "
+                                                 "(tcp://127.0.0.1:* picks a free port)")
+    p.add_argument("--loop", action="store_true", help="start again at the end, for ever")
+    p.add_argument("--kbps", type=_kbps, default=None, help="rate for a parameter file or corpus clip")
+    p.add_argument("--intra", type=_intra, default=0.5,
+                   help="seconds between intra packets when encoding here (default 0.5; on lossy "
+                        "links 0.04, every frame intra, with about twice the --kbps: "
+                        "benchmarks/net_notes.md)")
+    p.add_argument("--frames-per-packet", type=_frames_per_packet, default=1,
+                   help="frames per packet when encoding here (default 1: one frame of latency)")
+    p.add_argument("--clip", default=None, help="which clip of a corpus folder (default the first)")
+    p.add_argument("--two-pass", action="store_true",
+                   help="plan the rate from the input itself (slower to start; default one-pass, live)")
+    p.add_argument("--model-bind", default=None,
+                   help="endpoint of the model service (default: the same host, a free port)")
+    p.add_argument("--speed", type=_speed, default=1.0, help="send this many times faster (tests)")
+    p.add_argument("--warmup", type=_seconds, default=None,
+                   help="seconds to wait (serving models) before the first packet")
+    p.add_argument("--json", action="store_true", help="print what was sent, as JSON, at the end")
+    _curve_options(p, server=True, client=False)
+    p.set_defaults(func=cmd_serve)
+
+    p = subparsers.add_parser("relay", help="forward a broadcast from one SUB to one PUB, serving models")
+    p.add_argument("--connect", required=True, help="upstream endpoint (a publisher or relay)")
+    p.add_argument("--bind", required=True, help="downstream endpoint to bind")
+    p.add_argument("--cache", default=None, help="model cache folder (default ~/.cache/facecast/models)")
+    p.add_argument("--model-bind", default=None, help="endpoint of this relay's model service")
+    p.add_argument("--model-endpoint", default=None,
+                   help="upstream model service (default: the upstream host, the port its HEADER names)")
+    p.add_argument("--json", action="store_true", help="print counts as JSON at the end")
+    _curve_options(p, server=True, client=True)
+    p.set_defaults(func=cmd_relay)
+
+    p = subparsers.add_parser("play", help="subscribe, decode and render the face live")
+    p.add_argument("--connect", required=True, help="a publisher's or relay's endpoint")
+    p.add_argument("-o", "--output", default=None, help="an mp4 to write, or - for raw rgb24 frames "
+                                                        "on stdout (size in the JSON)")
+    p.add_argument("--frames", type=_positive, default=None, help="stop after N frames")
+    p.add_argument("--fps", type=_fps, default=None, help="output frame rate (default the stream's)")
+    p.add_argument("--interp", default="linear",
+                   help="interpolation plugin: hold | linear | cubic | catmull-rom | ... (default linear)")
+    p.add_argument("--jitter", type=_positive, default=3, help="jitter buffer in frames (default 3)")
+    p.add_argument("--view", type=_port, default=None,
+                   help="serve a live view on http://127.0.0.1:PORT/ (0: any free port)")
+    p.add_argument("--json", action="store_true", help="print one JSON summary at the end")
+    p.add_argument("--model", default=None, help="the model to use; a stream for another is refused")
+    p.add_argument("--cache", default=None, help="model cache folder (default ~/.cache/facecast/models)")
+    p.add_argument("--model-endpoint", default=None, help="model service (default: from the stream)")
+    p.add_argument("--size", type=_size, default=None,
+                   help="canvas WxH in stream coordinates (default: a crop around the first face)")
+    p.add_argument("--timeout", type=_seconds, default=None, help="stop after this many seconds")
+    p.add_argument("--speed", type=_speed, default=1.0, help="run the display clock faster (tests)")
+    p.add_argument("--simulate-loss", type=_loss, default=0.0,
+                   help="drop this share of packets on arrival (measurements)")
+    p.add_argument("--loss-burst", type=_positive, default=1, help="simulated losses come in bursts of N")
+    p.add_argument("--loss-seed", type=int, default=0)
+    _curve_options(p, server=False, client=True)
+    p.set_defaults(func=cmd_play)
+
+    p = subparsers.add_parser("keygen", help="write a CURVE key pair (NAME.key, NAME.key_secret)")
+    p.add_argument("folder")
+    p.add_argument("name")
+    p.set_defaults(func=cmd_keygen)
+
+
+def add_eval(eval_subparsers) -> None:
+    """No ``facecast eval`` command of this area: the benchmarks measure the broadcast."""

@@ -1,0 +1,133 @@
+"""The track commands of the facecast CLI (issue 3): track, bootstrap, import-landmarks, eval track."""
+
+from __future__ import annotations
+
+import sys
+
+from facecast.cli.main import _emit, _fraction, _positive
+
+
+def _fitting(model, model_path, corpus, progress: bool):
+    from facecast.track.aam import FittingModel
+    from facecast.track.appearance import fitting_appearance
+
+    appearance, source = fitting_appearance(model, model_path, corpus, progress=progress)
+    if progress:
+        print(f"fitting appearance: {source}", file=sys.stderr)
+    return FittingModel(model, appearance=appearance)
+
+
+def cmd_track(args) -> int:
+    from facecast.model.modelio import load_model
+    from facecast.corpus.reader import open_corpus
+    from facecast.track.video import track_video
+
+    model = load_model(args.model)
+    corpus = open_corpus(args.corpus) if args.corpus else None
+    fitting = _fitting(model, args.model, corpus, not args.quiet)
+    start = None
+    if args.start is not None:
+        from facecast.corpus.landmark_import import first_face
+
+        start = first_face(args.start)
+    summary = track_video(model, fitting, args.video, args.output, threshold=args.threshold,
+                          progress=not args.quiet, start=start)
+    _emit(summary, args.json)
+    return 0
+
+
+def cmd_bootstrap(args) -> int:
+    from facecast.track.bootstrap import bootstrap
+
+    summary = bootstrap(args.corpus, args.labels, args.output, work=args.work,
+                        variance=args.variance, threshold=args.threshold,
+                        build_clips=args.build_clips, progress=not args.quiet)
+    _emit(summary, args.json)
+    return 0
+
+
+def cmd_import_landmarks(args) -> int:
+    from facecast.corpus.landmark_import import import_landmarks, save_landmarks
+
+    landmarks = import_landmarks(args.source, frames=args.frames)
+    save_landmarks(args.output, landmarks)
+    print(f"{args.output}: {len(landmarks)} frames of {landmarks.shape[1]} points", file=sys.stderr)
+    return 0
+
+
+def cmd_eval_track(args) -> int:
+    import cv2
+
+    from facecast.model.modelio import load_model
+    from facecast.corpus.reader import open_corpus
+    from facecast.track.evaluate import evaluate_tracking, held_out_clips
+
+    cv2.setNumThreads(1)          # fps is quoted for one thread, OpenCV's workers included
+    model = load_model(args.model)
+    corpus = open_corpus(args.corpus)
+    fitting = _fitting(model, args.model, corpus, not args.quiet)
+    chosen = held_out_clips(model, corpus, held_out=not args.all, clips=args.clips)
+    result = evaluate_tracking(model, fitting, chosen, threshold=args.threshold,
+                               progress=not args.quiet)
+    _emit(result, args.json)
+    return 0
+
+
+def _threshold(p) -> None:
+    p.add_argument("--threshold", type=_fraction, default=0.5,
+                   help="fit quality below which a frame is lost and the detector restarts (default 0.5)")
+
+
+def add_commands(subparsers) -> None:
+    """Add this area's top-level commands to the CLI."""
+    p = subparsers.add_parser("track", help="track a face through a video: pose, c, quality per frame")
+    p.add_argument("model", help="model file (.fcm)")
+    p.add_argument("video", help="any video PyAV reads")
+    p.add_argument("-o", "--output", required=True, help="parameter file to write (.npz)")
+    p.add_argument("--corpus", default=None,
+                   help="the model's training corpus, for its fitting appearance "
+                        "(default: the corpus the model names, or MODEL.aam.npz beside it)")
+    p.add_argument("--start", default=None,
+                   help="landmarks for the first frame instead of the detector: a .npy (corpus "
+                        "format), .pts or OpenFace .csv; its first frame with a face is used")
+    _threshold(p)
+    p.add_argument("--json", action="store_true", help="one JSON object")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_track)
+
+    p = subparsers.add_parser("bootstrap", help="model of the labelled frames -> track the corpus -> full model")
+    p.add_argument("corpus")
+    p.add_argument("--labels", required=True, help="(clip, frame) list, the format of labelled-50.txt")
+    p.add_argument("-o", "--output", required=True, help="the full model to write")
+    p.add_argument("--work", default=None,
+                   help="folder for the tracked corpus (default OUTPUT with suffix .work)")
+    p.add_argument("--variance", type=_fraction, default=0.95)
+    p.add_argument("--build-clips", type=_positive, default=None,
+                   help="build the full model from the first N tracked clips only (the rest stay held out)")
+    _threshold(p)
+    p.add_argument("--json", action="store_true", help="one JSON object")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_bootstrap)
+
+    p = subparsers.add_parser("import-landmarks",
+                              help="iBUG .pts files or an OpenFace CSV -> landmarks .npy (corpus format)")
+    p.add_argument("source", help="a .pts file, a folder of .pts files, or an OpenFace .csv")
+    p.add_argument("-o", "--output", required=True, help=".npy to write: float32 (frames, 68, 2)")
+    p.add_argument("--frames", type=_positive, default=None,
+                   help="pad with NaN rows (no face) to this many frames")
+    p.set_defaults(func=cmd_import_landmarks)
+
+
+def add_eval(eval_subparsers) -> None:
+    """Add this area's `facecast eval ...` commands."""
+    e = eval_subparsers.add_parser("track", help="track held-out clips from the detector; nme, fps, PSNR")
+    e.add_argument("model")
+    e.add_argument("corpus")
+    e.add_argument("--json", action="store_true", help="one JSON object")
+    e.add_argument("--clips", type=_positive, default=None,
+                   help="evaluate only the first N clips (after skipping the training clips)")
+    e.add_argument("--all", action="store_true",
+                   help="include the model's training clips (default: held out only)")
+    _threshold(e)
+    e.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    e.set_defaults(func=cmd_eval_track)

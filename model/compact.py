@@ -1,0 +1,159 @@
+"""The codec model: a compact variant of a model file for senders and receivers (under 4 MB).
+
+A full model file keeps the appearance PCA's modes P_a (3N x t_a, float32: 42 MB
+on GRID) because building and analysis need them. Encoding and decoding need
+only equation (2) folded: the appearance basis ``P_a Q_a`` (3N x t, t the kept
+combined components) and the shape basis. Stored in float16 (11 significant
+bits; each entry is about 1/sqrt(3N), so the rendered error is hundredths of a
+grey level) that is 3 MB for GRID's 9,682 pixels and 52 components. Projection
+needs no more, because ``c = Q_s^T W_s b_s + (P_a Q_a)^T (g - a_mean)``.
+
+The container is spec/model.md's, with meta ``format = "facecast-codec-model"``.
+Its arrays (beyond the model's reference and shape arrays, and combined_variances):
+
+| array | dtype | shape | meaning |
+|---|---|---|---|
+| `appearance_basis` | `<f2` | (3N, t) | P_a Q_a, equation (2)'s folded appearance basis |
+| `appearance_mean` | `<f4` | (3N,) | a_mean |
+| `shape_combined` | `<f8` | (t_s, t) | Q_s |
+| `training_poses` | `<f4` | (n, 4) | optional, as in the model file (rate control's pose statistics) |
+
+Meta ``source_model_id`` names the full model it came from. It is a model of its
+own: its id is its own content hash, and streams made with it name it.
+
+``load_compact`` returns a ``Model`` in which the appearance "modes" are the
+folded basis and the combined modes are ``[Q_s; I]``: the same equation (2), so
+``project``, ``instance`` and ``render`` work unchanged. (``Model`` documents its
+combined modes as orthonormal; no operation relies on it, but a cleaner change,
+which this issue may not make, would give ``Model`` an optional folded form and
+let ``codec/modelio.load_model`` read both formats, dispatching on meta
+``format``: see benchmarks/codec_notes.md.)
+
+    facecast compact MODEL -o CODEC_MODEL [--components N]
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from facecast.model.combined import Model
+from facecast.model.modelfile import read_model_file, write_model_file
+from facecast.model.modelio import (check_finite, check_shape_and_reference, check_training,
+                                    reference_of)
+from facecast.errors import ModelError, ModelFileError
+
+FORMAT = "facecast-codec-model"
+CONTENT_VERSION = 1
+
+ARRAYS = {
+    "mean_shape": ("<f8", 2),
+    "shape_modes": ("<f8", 2),
+    "shape_variances": ("<f8", 1),
+    "shape_combined": ("<f8", 2),
+    "reference_points": ("<f8", 2),
+    "triangles": ("<i4", 2),
+    "pixels": ("<u2", 2),
+    "pixel_triangles": ("<u2", 1),
+    "appearance_mean": ("<f4", 1),
+    "appearance_basis": ("<f2", 2),
+    "combined_variances": ("<f8", 1),
+}
+
+
+def compact_arrays(model: Model, components: int | None = None) -> tuple[dict, dict]:
+    """(meta, arrays) of the codec model of ``model``, keeping its first ``components`` c."""
+    from facecast.model.segments import owns_pixels
+
+    if owns_pixels(model):
+        # A codec model keeps the whole-face part only, which holds an owned mouth at its mean.
+        raise ModelError("the codec model holds no segment sub-models, and this model's segments "
+                         "own pixels (the mam's mouth): compact a whole-face model, or build the "
+                         "mam with --segment-param closed_mouth=0")
+    t = model.t_combined if components is None else components
+    if not 1 <= t <= model.t_combined:
+        raise ModelError(f"components: {t}, the model has 1..{model.t_combined}")
+    if model.reference.n_pixels >= 65536 or len(model.reference.triangles) >= 65536:
+        raise ModelError("the codec model stores pixels and their triangles as uint16: "
+                         f"{model.reference.n_pixels} pixels is too many")
+    ts = model.t_shape
+    q = model.combined_modes[:, :t]
+    basis = model.appearance_modes.astype(np.float64) @ q[ts:]
+    if np.abs(basis).max() >= 65504:
+        raise ModelError("appearance basis out of float16 range")
+    meta = dict(model.meta)
+    meta.update(format=FORMAT, content_version=CONTENT_VERSION, shape_weight=float(model.shape_weight),
+                source_model_id=model.model_id, components=t)
+    arrays = {
+        "mean_shape": model.mean_shape.astype("<f8"),
+        "shape_modes": model.shape_modes.astype("<f8"),
+        "shape_variances": model.shape_variances.astype("<f8"),
+        "shape_combined": np.ascontiguousarray(q[:ts]).astype("<f8"),
+        "reference_points": model.reference.points.astype("<f8"),
+        "triangles": model.reference.triangles.astype("<i4"),
+        "pixels": model.reference.pixels.astype("<u2"),
+        "pixel_triangles": model.reference.tri_index.astype("<u2"),
+        "appearance_mean": model.appearance_mean.astype("<f4"),
+        "appearance_basis": basis.astype("<f2"),
+        "combined_variances": model.combined_variances[:t].astype("<f8"),
+    }
+    if model.training_poses is not None:
+        arrays["training_poses"] = model.training_poses.astype("<f4")
+        arrays["training_frames"] = model.training_frames.astype("<i4")
+    return meta, arrays
+
+
+def save_compact(model: Model, path: str | os.PathLike, components: int | None = None) -> str:
+    """Write the codec model of ``model``; returns its id."""
+    meta, arrays = compact_arrays(model, components)
+    return write_model_file(path, meta, arrays)
+
+
+def _check(cond: bool, path, what: str) -> None:
+    if not cond:
+        raise ModelFileError(f"{path}: not a consistent facecast codec model: {what}")
+
+
+def load_compact(path: str | os.PathLike) -> Model:
+    """Read a codec model as a ``Model`` (see the module docstring for its form)."""
+    meta, a, model_id = read_model_file(path, expect=ARRAYS)
+    _check(meta.get("format") == FORMAT, path, f"meta 'format' is {meta.get('format')!r}")
+    _check(meta.get("content_version") == CONTENT_VERSION, path, "unknown content version")
+    w_s = meta.get("shape_weight")
+    _check(isinstance(w_s, float) and w_s > 0 and np.isfinite(w_s), path, "meta 'shape_weight'")
+    p, ts, n = check_shape_and_reference(a, path, _check)
+    basis = a["appearance_basis"]
+    t = basis.shape[1]
+    _check(a["shape_combined"].shape == (ts, t), path, "shape_combined must be (t_s, t)")
+    _check(basis.shape == (3 * n, t) and t >= 1 and a["appearance_mean"].shape == (3 * n,), path,
+           "appearance_basis must be (3N, t) and appearance_mean (3N,)")
+    _check(a["combined_variances"].shape == (t,), path, "combined_variances must be (t,)")
+    check_finite(a, path, _check)
+    poses, frames = check_training(a, meta, path, _check)
+    ref = reference_of(a, path)
+    # Equation (2) unchanged: appearance "modes" P_a Q_a, combined modes [Q_s; I].
+    combined = np.concatenate([a["shape_combined"], np.eye(t)], axis=0)
+    return Model(
+        mean_shape=np.array(a["mean_shape"]), shape_modes=np.array(a["shape_modes"]),
+        shape_variances=np.array(a["shape_variances"]), reference=ref,
+        appearance_mean=np.array(a["appearance_mean"]),
+        appearance_modes=basis.astype(np.float32),
+        appearance_variances=np.array(a["combined_variances"]), shape_weight=w_s,
+        combined_modes=combined, combined_variances=np.array(a["combined_variances"]),
+        meta=meta, model_id=model_id,
+        training_poses=poses, training_frames=frames)
+
+
+def load_any_model(path: str | os.PathLike) -> Model:
+    """A full model file or a codec model, whichever ``path`` holds."""
+    from facecast.model.modelio import load_model
+    try:
+        return load_model(path)
+    except ModelFileError as first:
+        try:
+            return load_compact(path)
+        except ModelFileError as second:
+            if "meta 'format'" in str(second):
+                raise first from None              # neither: the full model's complaint
+            raise

@@ -1,0 +1,251 @@
+"""The publisher: a bitstream sent in real time on a PUB socket, and its model served beside it.
+
+    pub = Publisher(model_path, "tcp://127.0.0.1:*")      # binds PUB and the model service
+    pub.run(source, loop=True, stop=event)                  # until the source ends or stop is set
+
+A **source** is a stream header and an iterable of ``Packet`` (codec/bitstream.py)
+with pts, frame count and send time: a stream file (``stream_source``), a
+parameter file or corpus clip encoded here (``encoded_source``), or a live encoder
+over frames as they arrive (``live_source``: the hook for a tracked video).
+Packets leave at their send time (``Packet.send_time`` frame periods after the
+first, divided by ``speed``); a HEADER message goes out before every intra packet,
+so a receiver joining at any moment starts within one intra interval (spec/wire.md).
+"""
+
+from __future__ import annotations
+
+import secrets
+import threading
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+import zmq
+
+from facecast.codec.bitstream import Decoder, Packet, StreamHeader, read_stream
+from facecast.errors import BitstreamError, ModelError
+from facecast.net import wire
+from facecast.net.models import answer_request
+from facecast.net.sockets import MAX_REQUEST_FRAME, Curve, NetError, bind, configure, endpoint_host
+
+__all__ = ["Publisher", "Source", "stream_source", "encoded_source", "live_source",
+           "VIDEO_SUFFIXES"]
+
+VIDEO_SUFFIXES = {".mp4", ".mkv", ".avi", ".mov", ".mpg", ".mpeg", ".webm"}
+
+
+@dataclass
+class Source:
+    header: StreamHeader
+    packets: Iterable[Packet]       # re-iterable for --loop (a list), or a live generator
+    periods: int | None             # the length in frame periods (a loop's pts step); None: live
+    name: str = ""
+    kbps: float | None = None
+
+
+def stream_source(path, model) -> Source:
+    """A stream file; each packet decoded once here to learn its pts and frame count."""
+    header, datas = read_stream(path)
+    decoder = Decoder(header, model)       # refuses a stream for another model, naming both ids
+    packets = []
+    for k, data in enumerate(datas):
+        try:
+            frames = decoder.decode(data)
+        except BitstreamError as exc:
+            raise BitstreamError(f"{path}: packet {k}: {exc}") from None
+        packets.append(Packet(data, data[0] & 0x7F, frames[0].pts, bool(data[0] >> 7), len(frames)))
+    if not packets:
+        raise BitstreamError(f"{path}: no packets to send")
+    periods = packets[-1].pts + packets[-1].n_frames
+    size = len(header.to_bytes()) + sum(len(p) for p in packets)
+    return Source(header, packets, periods, Path(path).name,
+                  round(8 * size * float(header.rate) / periods / 1000, 3))
+
+
+def encoded_source(model, path, kbps: float, intra_seconds: float = 0.5,
+                   frames_per_packet: int = 1, clip: str | None = None, two_pass: bool = False) -> Source:
+    """A parameter file or corpus clip, encoded at ``kbps``.
+
+    One-pass by default, planned from the model alone as a live encoder is (under a
+    second); ``two_pass`` plans from the input itself, closer to the rate, but takes
+    tens of seconds before the first packet (``facecast encode`` then ``serve`` the
+    stream file is the same and can be done ahead).
+    """
+    from facecast.codec.encoder import encode_all
+    from facecast.codec.ratecontrol import Sequence, plan_stream, plan_two_pass
+    from facecast.cli.codec import _input_params
+
+    pose, c, rate, pts, periods, name, _frames = _input_params(model, Path(path), clip)
+    from facecast.model.segments import owns_pixels
+
+    if owns_pixels(model):
+        # Encoded here the segments are sent closed, which an owned mouth cannot afford.
+        raise ModelError(f"{path}: this model's segments own the mouth, and serve does not code "
+                         "segment weights; `facecast encode` the clip first and serve the stream file")
+    seq = Sequence(pose, c, pts, periods)
+    if two_pass:
+        settings, schedule = plan_two_pass(model, kbps, seq, rate, intra_seconds=intra_seconds,
+                                           frames_per_packet=frames_per_packet)
+    else:
+        settings, schedule = plan_stream(model, kbps, rate, intra_seconds=intra_seconds,
+                                         frames_per_packet=frames_per_packet), {}
+    encoder, packets = encode_all(settings, seq.frames(), schedule)
+    size = encoder.header_bytes + sum(len(p) for p in packets)
+    return Source(settings.header, packets, periods, name,
+                  round(8 * size * float(rate) / periods / 1000, 3))
+
+
+def live_source(model, frames: Iterable, kbps: float, rate: Fraction, intra_seconds: float = 0.5,
+                frames_per_packet: int = 1, name: str = "live") -> Source:
+    """Frames (FrameParams) as they arrive, e.g. from a tracker, encoded one-pass as they come.
+
+    The hook for ``facecast serve MODEL VIDEO``: a tracker yields FrameParams at the
+    video's pace and each packet is sent as soon as the encoder completes it.
+    """
+    from facecast.codec.encoder import Encoder
+    from facecast.codec.ratecontrol import plan_stream
+
+    settings = plan_stream(model, kbps, rate, intra_seconds=intra_seconds,
+                           frames_per_packet=frames_per_packet)
+
+    def packets() -> Iterator[Packet]:
+        encoder = Encoder(settings)
+        for frame in frames:
+            yield from encoder.encode(frame)
+        yield from encoder.encode(None)
+
+    return Source(settings.header, packets(), None, name, kbps)
+
+
+def tracked_video_source(model, model_path, path, kbps: float, intra_seconds: float,
+                         frames_per_packet: int) -> Source:
+    """A video tracked live (issue 3), encoded one-pass and sent as the tracker goes.
+
+    Written against the tracker's API as it stood while issue 3 was in progress
+    (``Tracker(model, FittingModel(model, appearance=...)).track(rgb) -> TrackedFrame``);
+    a tracker that is missing or has changed is a NetError saying so, not a traceback.
+    """
+    try:
+        from facecast.track.aam import FittingModel
+        from facecast.track.appearance import fitting_appearance
+        from facecast.track.tracker import Tracker
+        from facecast.track.video import video_rate
+    except ImportError as exc:
+        raise NetError(f"{path}: serving a video needs the tracker (facecast.track, issue 3): {exc}; "
+                       "track it to a parameter file with facecast track and serve that") from None
+    from facecast.codec.bitstream import FrameParams
+    from facecast.corpus.reader import iter_video
+
+    appearance, _ = fitting_appearance(model, model_path, None)
+    tracker = Tracker(model, FittingModel(model, appearance=appearance))
+
+    def frames():
+        for index, image in enumerate(iter_video(path)):
+            fit = tracker.track(image)
+            yield FrameParams(index, np.asarray(fit.pose, np.float64), np.asarray(fit.c, np.float64))
+
+    return live_source(model, frames(), kbps, Fraction(video_rate(path)), intra_seconds,
+                       frames_per_packet, Path(path).name)
+
+
+class Publisher:
+    """A PUB socket for the broadcast and a ROUTER socket serving the model file."""
+
+    def __init__(self, model_path, bind_endpoint: str, curve: Curve | None = None,
+                 model_bind: str | None = None, ctx: zmq.Context | None = None,
+                 session: int | None = None):
+        self.model_bytes = Path(model_path).read_bytes()
+        self.model_id = self.model_bytes[-32:-16].hex()
+        self.ctx = ctx or zmq.Context.instance()
+        self.pub = configure(self.ctx.socket(zmq.PUB), curve, server=True)
+        self.pub.setsockopt(zmq.SNDHWM, 10000)
+        self.endpoint = bind(self.pub, bind_endpoint)
+        self.models = configure(self.ctx.socket(zmq.ROUTER), curve, server=True,
+                                max_frame=MAX_REQUEST_FRAME)
+        if model_bind is None:
+            model_bind = f"tcp://{endpoint_host(self.endpoint)}:*" if self.endpoint.startswith("tcp://") \
+                else None
+        self.model_endpoint = bind(self.models, model_bind) if model_bind else None
+        self.model_port = int(self.model_endpoint.rsplit(":", 1)[1]) if self.model_endpoint and \
+            self.model_endpoint.startswith("tcp://") else 0
+        self.session = secrets.randbits(32) if session is None else session
+        self.stats = {"packets": 0, "headers": 0, "bytes": 0, "model_requests": 0, "late_s_max": 0.0}
+        self._counter = 0
+
+    def _lookup(self, model_id: str):
+        return self.model_bytes if model_id == self.model_id else None
+
+    def serve_models(self, timeout_s: float) -> None:
+        """Answer model requests for up to ``timeout_s`` seconds (the pause between packets)."""
+        deadline = time.monotonic() + max(timeout_s, 0.0)
+        while True:
+            left = deadline - time.monotonic()
+            if not self.models.poll(max(0, int(left * 1000))):
+                if left <= 0:
+                    return
+                continue
+            frames = self.models.recv_multipart()
+            if len(frames) >= 3 and frames[1] == b"":       # REQ peer: identity, delimiter, body
+                reply = answer_request(frames[2:], self._lookup)
+                self.models.send_multipart(frames[:2] + reply)
+                self.stats["model_requests"] += 1
+            if time.monotonic() >= deadline:
+                return
+
+    def _envelope(self, kind: int, pts_offset: int) -> wire.Envelope:
+        return wire.Envelope(kind, self.session, self._counter, time.time_ns() // 1000, pts_offset)
+
+    def send_header(self, source: Source, pts_offset: int) -> None:
+        info = {"model_port": self.model_port, "model_bytes": len(self.model_bytes),
+                "source": source.name[:64]}
+        if source.kbps is not None:
+            info["kbps"] = float(source.kbps)
+        self.pub.send_multipart(wire.build_header_message(
+            self._envelope(wire.HEADER, pts_offset), source.header.to_bytes(), info))
+        self.stats["headers"] += 1
+
+    def send_packet(self, packet: Packet, pts_offset: int) -> None:
+        self.pub.send_multipart(wire.build_packet_message(self._envelope(wire.PACKET, pts_offset),
+                                                          bytes(packet)))
+        self._counter = (self._counter + 1) & 0xFFFFFFFF
+        self.stats["packets"] += 1
+        self.stats["bytes"] += len(packet)
+
+    def run(self, source: Source, loop: bool = False, speed: float = 1.0,
+            stop: threading.Event | None = None, warmup_s: float = 0.0) -> dict:
+        """Send ``source`` in real time (``speed`` times faster); returns the counts sent."""
+        if source.header.model_id != self.model_id:
+            raise NetError(f"the stream is for model {source.header.model_id}, the publisher "
+                           f"serves model {self.model_id}")
+        stop = stop or threading.Event()
+        fps = float(source.header.rate)
+        self.serve_models(warmup_s)
+        start, pts_offset, first_pts = time.monotonic(), 0, None
+        while not stop.is_set():
+            sent_any = False
+            for packet in source.packets:
+                if stop.is_set():
+                    break
+                if first_pts is None:
+                    first_pts = packet.pts
+                due = start + (packet.send_time + pts_offset - first_pts) / fps / speed
+                # Paced by the clock; a live source slower than real time is sent as it comes.
+                self.serve_models(due - time.monotonic())
+                self.stats["late_s_max"] = max(self.stats["late_s_max"], time.monotonic() - due)
+                if packet.intra:
+                    self.send_header(source, pts_offset)
+                self.send_packet(packet, pts_offset)
+                sent_any = True
+            if not loop or source.periods is None or not sent_any:
+                break
+            pts_offset += source.periods
+        if not stop.is_set():
+            self.pub.send_multipart(wire.build_end_message(self._envelope(wire.END, pts_offset)))
+        return dict(self.stats)
+
+    def close(self) -> None:
+        self.pub.close(0)
+        self.models.close(0)

@@ -1,0 +1,74 @@
+"""``facecast track``: one video in, one parameter file out (the encoder's input).
+
+The parameter file is ``facecast.params``' .npz: ``pose`` (n, 4), ``c`` (n, t),
+``fps``, ``pts``, ``quality`` (n,) in [0, 1] (below the tracker's threshold, 0.5 by
+default, the frame was lost: its landmarks are the failed fit's, or the last good
+frame's when no face was found at all) and ``landmarks`` (n, 68, 2).
+"""
+
+from __future__ import annotations
+
+from fractions import Fraction
+import av
+import numpy as np
+
+from facecast.model.combined import Model
+from facecast.corpus.reader import iter_video
+from facecast.errors import CorpusError
+from facecast.params import write_params
+from facecast.progress import Progress
+from facecast.track.aam import FittingModel
+from facecast.track.tracker import DEFAULT_THRESHOLD, Tracker, TrackedFrame
+
+
+def video_rate(path) -> Fraction:
+    """The frame rate a video declares (25 if it declares none)."""
+    try:
+        with av.open(str(path)) as container:
+            rate = container.streams.video[0].average_rate if container.streams.video else None
+    except (av.error.FFmpegError, OSError, ValueError) as exc:
+        raise CorpusError(f"{path}: cannot read video: {exc}") from None
+    return Fraction(rate) if rate else Fraction(25)
+
+
+def track_frames(model: Model, fitting: FittingModel, frames, threshold: float = DEFAULT_THRESHOLD,
+                 start: np.ndarray | None = None, progress: bool = False) -> list[TrackedFrame]:
+    """Track an iterable of RGB frames; one TrackedFrame each."""
+    tracker = Tracker(model, fitting, threshold=threshold, start=start)
+    out = []
+    bar = Progress("tracking", enabled=progress)
+    for frame in frames:
+        out.append(tracker.track(frame))
+        bar.update()
+    bar.close()
+    return out
+
+
+def write_tracked(path, model: Model, results: list[TrackedFrame], fps: Fraction) -> None:
+    """The tracked frames as a parameter file (see the module doc)."""
+    if not results:
+        raise CorpusError(f"{path}: no frames were tracked")
+    pose = np.stack([r.pose for r in results])
+    c = np.stack([r.c for r in results])
+    quality = np.array([r.quality for r in results])
+    landmarks = np.stack([r.landmarks for r in results])
+    write_params(path, pose, c, fps, np.arange(len(results)), quality=quality, landmarks=landmarks)
+
+
+def track_video(model: Model, fitting: FittingModel, video, output,
+                threshold: float = DEFAULT_THRESHOLD, progress: bool = True,
+                start: np.ndarray | None = None) -> dict:
+    """Track ``video`` and write ``output``; returns a summary.
+
+    ``start`` (68, 2) replaces the detector on the first frame (landmarks imported
+    from another tool); later losses still restart from the detector.
+    """
+    fps = video_rate(video)
+    results = track_frames(model, fitting, iter_video(video), threshold, start=start,
+                           progress=progress)
+    write_tracked(output, model, results, fps)
+    q = np.array([r.quality for r in results])
+    seconds = sum(r.seconds for r in results)
+    return {"output": str(output), "frames": len(results), "lost_frames": int(sum(r.lost for r in results)),
+            "quality_median": round(float(np.median(q)), 4),
+            "fps": round(len(results) / seconds, 1) if seconds else 0.0}
