@@ -8,7 +8,7 @@ conventional codecs (PyAV) encode the cropped frames, yuv420p, at a sweep of
 CRF values (x264 veryslow, x265 slow, SVT-AV1 preset 4; their own default GOP, so
 one key frame per clip: generous to them, as facecast sends an intra frame
 every 0.5 s). Every PSNR is over the same pixels: the face region of each frame
-(facecast.evaluation.reconstruct: the landmarks' hull shrunk by 3 px) inside the crop, pooled
+(facecast.model.regions: the landmarks' hull shrunk by 3 px) inside the crop, pooled
 over frames. Rates are the bytes written (stream-file bytes with headers for
 facecast, all packets for the others) over the clips' duration.
 
@@ -45,11 +45,11 @@ from _common import CORPUS, ROOT, need_corpus  # noqa: E402
 from facecast.codec.bitstream import Decoder, split_stream, stream_bytes  # noqa: E402
 from facecast.codec.encoder import encode_all  # noqa: E402
 from facecast.model.combined import render  # noqa: E402
-from facecast.model.compact import load_any_model as load_model  # noqa: E402
+from facecast.model.modelio import load_model  # noqa: E402
 from facecast.codec.ratecontrol import plan_two_pass  # noqa: E402
 from facecast.evaluation.codec import clip_params, held_out_corpus  # noqa: E402
 from facecast.corpus.reader import Corpus, iter_video, open_corpus  # noqa: E402
-from facecast.evaluation.reconstruct import psnr_from_mse, region_masks  # noqa: E402
+from facecast.model.regions import psnr_from_mse, region_masks  # noqa: E402
 
 CROP_W, CROP_H = 128, 160
 FPS = 25

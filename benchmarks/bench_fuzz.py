@@ -26,8 +26,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from facecast.codec.bitstream import (Decoder, FrameParams, StreamHeader, split_stream,
-                                      stream_bytes)
+from facecast.codec.bitstream import Decoder, StreamHeader, split_stream, stream_bytes
+from facecast.params import FrameParams
 from facecast.codec.encoder import EncoderSettings, encode_all
 from facecast.errors import BitstreamError
 

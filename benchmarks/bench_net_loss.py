@@ -55,12 +55,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=3, help="loss patterns per clip")
     args = ap.parse_args(argv)
 
-    from facecast.model.compact import load_any_model
+    from facecast.model.modelio import load_model
     from facecast.codec.encoder import encode_all
     from facecast.codec.ratecontrol import plan_two_pass
     from facecast.evaluation.codec import clip_params, held_out_corpus
     from facecast.corpus.reader import open_corpus
-    from facecast.evaluation.reconstruct import psnr_from_mse, region_masks
+    from facecast.model.regions import psnr_from_mse, region_masks
     from facecast.net.loopback import reference_decode
     from facecast.net.receiver import LossModel
     from facecast.player.offline import simulate
@@ -69,7 +69,7 @@ def main(argv=None) -> int:
 
     need_corpus(Path(args.corpus))
     configs = [tuple(float(v) for v in text.split(":")) for text in args.configs]
-    model = load_any_model(args.model)
+    model = load_model(args.model)
     corpus = held_out_corpus(model, open_corpus(args.corpus), args.clips)
     renderer = model.renderer
     plugins = list(interpolators)

@@ -38,19 +38,19 @@ def main(argv=None) -> int:
     ap.add_argument("--kbps", type=float, default=2.0)
     args = ap.parse_args(argv)
 
-    from facecast.model.compact import load_any_model
+    from facecast.model.modelio import load_model
     from facecast.codec.encoder import encode_all
     from facecast.codec.ratecontrol import plan_two_pass
     from facecast.evaluation.codec import clip_params, held_out_corpus
     from facecast.corpus.reader import open_corpus
-    from facecast.evaluation.reconstruct import ErrorPool
+    from facecast.model.regions import ErrorPool
     from facecast.net.loopback import reference_decode
     from facecast.player.timeline import Timeline
     from facecast.plugins.interpolation import interpolators
     from facecast.progress import track
 
     need_corpus(Path(args.corpus))
-    model = load_any_model(args.model)
+    model = load_model(args.model)
     corpus = held_out_corpus(model, open_corpus(args.corpus), args.clips)
     renderer = model.renderer
     pad = lambda v: np.concatenate([v[4:], np.zeros(model.t_combined - len(v) + 4)])  # noqa: E731

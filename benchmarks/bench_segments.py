@@ -63,7 +63,7 @@ def sensitivity(model, corpus, n_clips: int = 3) -> dict:
     from facecast.model.segments import (is_open, relative_sensitivities, render_with_segments,
                                          segment_weights)
     from facecast.corpus.reader import Corpus, iter_labelled_frames
-    from facecast.evaluation.reconstruct import hull_mask
+    from facecast.model.regions import hull_mask
 
     trained = set(model.meta["clips"])
     clips = tuple(c for c in corpus.clips if c.name in trained)[:n_clips]
@@ -109,9 +109,9 @@ def speed(model, corpus, frames: int = 100, passes: int = 5) -> dict:
     from facecast.model.combined import project, render
     from facecast.model.segments import is_open, render_with_segments, segment_weights
     from facecast.corpus.reader import Corpus, iter_labelled_frames
-    from facecast.evaluation.segments import held_out_clips
+    from facecast.corpus.reader import held_out_corpus
 
-    held = held_out_clips(model, corpus, 3)
+    held = held_out_corpus(model, corpus, 3)
     items = []
     for _, _, img, lm in iter_labelled_frames(Corpus(corpus.root, held.clips), progress=False):
         pose, c = project(model, img, lm)

@@ -12,49 +12,17 @@ optionally, ``pts`` (n,) int64, strictly increasing frame indices (default 0..n-
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
-from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
-from facecast.cli.main import _emit, _positive, number_in  # the CLI's argument checkers and printer
+from facecast.cli.args import emit, frame_size, frames_per_packet, interval_seconds, kbit_rate, positive_int
 from facecast.model.segments import owns_pixels
 from facecast.errors import ModelError
-from facecast.params import ParamFileError, read_params, write_params  # noqa: F401 (re-exported)
-
-
-_kbps = number_in(0.05, 1000, "kbit/s")
-
-
-def _frames_per_packet(text: str) -> int:
-    value = _positive(text)
-    if value > 16:
-        raise argparse.ArgumentTypeError(f"expected 1..16 frames per packet, got {text!r}")
-    return value
-
-
-_seconds = number_in(0, 60, "seconds", above_lo=True)
-
-
-def _input_params(model, path: Path, clip_name: str | None):
-    """(pose, c, fps, pts, duration in frames, name, clip params or None) from a parameter
-    file or a corpus folder's clip (whose frames a multi-segment model needs)."""
-    if path.is_dir():
-        from facecast.evaluation.codec import clip_params
-        from facecast.corpus.reader import Corpus, open_corpus
-        corpus = open_corpus(path)
-        clip = corpus.clip(clip_name) if clip_name else corpus.clips[0]
-        items = list(clip_params(model, Corpus(corpus.root, (clip,)),
-                                 keep_images=bool(getattr(model, "segments", ()))))
-        if not items:
-            raise ParamFileError(f"{clip.landmarks}: no frame with landmarks to encode")
-        seq = items[0].sequence
-        return seq.pose, seq.c, Fraction(25), seq.pts, seq.n_periods, clip.name, items[0]
-    pose, c, rate, pts = read_params(path)
-    return pose, c, rate, pts, int(pts[-1]) + 1, path.stem, None
+from facecast.model.clips import input_params
+from facecast.params import ParamFileError, write_params
 
 
 # ---------------------------------------------------------------- encode
@@ -63,11 +31,12 @@ def _input_params(model, path: Path, clip_name: str | None):
 def cmd_encode(args) -> int:
     from facecast.codec.bitstream import write_stream
     from facecast.codec.encoder import encode_all
-    from facecast.model.compact import load_any_model as load_model
-    from facecast.codec.ratecontrol import Sequence, plan_stream, plan_two_pass, window_bytes
+    from facecast.model.modelio import load_model
+    from facecast.codec.ratecontrol import plan_stream, plan_two_pass, window_bytes
+    from facecast.params import Sequence
 
     model = load_model(args.model)
-    pose, c, rate, pts, periods, name, item = _input_params(model, Path(args.input), args.clip)
+    pose, c, rate, pts, periods, name, item = input_params(model, Path(args.input), args.clip)
     segments = getattr(model, "segments", ())
     if item is None and owns_pixels(model):
         raise ModelError(f"{args.input}: a parameter file carries no segment weights, and this "
@@ -131,16 +100,6 @@ def _background(spec: str, size: tuple[int, int] | None) -> np.ndarray | None:
     return image
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WxH, e.g. 360x288, got {text!r}") from None
-    if not (16 <= w <= 4096 and 16 <= h <= 4096):
-        raise argparse.ArgumentTypeError(f"expected sizes in 16..4096, got {text!r}")
-    return w, h
-
-
 def decode_stream(model, path) -> tuple[object, list, list[str]]:
     """(header, decoded frames in pts order, messages of rejected packets) of a stream file."""
     from facecast.codec.bitstream import Decoder, read_stream
@@ -158,7 +117,7 @@ def decode_stream(model, path) -> tuple[object, list, list[str]]:
 
 
 def cmd_decode(args) -> int:
-    from facecast.model.compact import load_any_model as load_model
+    from facecast.model.modelio import load_model
     from facecast.player.mp4 import write_mp4
 
     model = load_model(args.model)
@@ -210,7 +169,7 @@ def cmd_decode(args) -> int:
 
 
 def cmd_eval_codec(args) -> int:
-    from facecast.model.compact import load_any_model as load_model
+    from facecast.model.modelio import load_model
     from facecast.evaluation.codec import eval_codec, training_sample
     from facecast.corpus.reader import open_corpus
 
@@ -225,7 +184,7 @@ def cmd_eval_codec(args) -> int:
                         plan=args.plan, training_sample=sample, intra_seconds=args.intra,
                         frames_per_packet=args.frames_per_packet, progress=not args.quiet,
                         fitting=fitting)
-    _emit(result, args.json)
+    emit(result, args.json)
     return 0
 
 
@@ -233,10 +192,10 @@ def cmd_eval_codec(args) -> int:
 
 
 def _stream_options(p) -> None:
-    p.add_argument("--kbps", type=_kbps, required=True, help="target rate in kbit/s, headers included")
-    p.add_argument("--intra", type=_seconds, default=0.5,
+    p.add_argument("--kbps", type=kbit_rate, required=True, help="target rate in kbit/s, headers included")
+    p.add_argument("--intra", type=interval_seconds, default=0.5,
                    help="seconds between intra frames, where a late receiver can start (default 0.5)")
-    p.add_argument("--frames-per-packet", type=_frames_per_packet, default=None,
+    p.add_argument("--frames-per-packet", type=frames_per_packet, default=None,
                    help="1..16; default one packet per intra period (latency = its length)")
 
 
@@ -258,7 +217,7 @@ def add_commands(subparsers) -> None:
                                               "basis, under 4 MB) for senders and receivers")
     p.add_argument("model", help="a full model file (facecast build)")
     p.add_argument("-o", "--output", required=True, help="codec model file to write")
-    p.add_argument("--components", type=_positive, default=None,
+    p.add_argument("--components", type=positive_int, default=None,
                    help="keep only the first N combined parameters (default all)")
     p.set_defaults(func=cmd_compact)
 
@@ -284,7 +243,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("-o", "--output", required=True, help="mp4 to write")
     p.add_argument("--background", default="grey",
                    help="'grey' (flat 128, the default) or an image file to render the face onto")
-    p.add_argument("--size", type=_size, default=None,
+    p.add_argument("--size", type=frame_size, default=None,
                    help="frame size WxH in the stream's coordinates (e.g. 360x288 for GRID); default: "
                         "a crop around the decoded faces, or the background image's size")
     p.set_defaults(func=cmd_decode)
@@ -298,12 +257,12 @@ def add_eval_codec(eval_subparsers) -> None:
     e.add_argument("corpus")
     _stream_options(e)
     e.add_argument("--json", action="store_true", help="one JSON object")
-    e.add_argument("--clips", type=_positive, default=None, help="only the first N held-out clips")
+    e.add_argument("--clips", type=positive_int, default=None, help="only the first N held-out clips")
     e.add_argument("--all-clips", action="store_true", help="include the clips the model was trained on")
     e.add_argument("--plan", choices=["two-pass", "training"], default="two-pass",
                    help="two-pass: each clip planned from itself (default); training: one plan "
                         "from training clips, live rate limiter")
-    e.add_argument("--training-clips", type=_positive, default=10,
+    e.add_argument("--training-clips", type=positive_int, default=10,
                    help="training clips for --plan training (default 10)")
     e.add_argument("--track", action="store_true", help="track each clip's video (facecast track) instead of using its landmarks")
     e.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

@@ -17,7 +17,7 @@ from facecast.model.combined import project, render
 from facecast.model.modelio import save_model
 from facecast.corpus.reader import Corpus, FrameReport, iter_labelled_frames, open_corpus
 from facecast.errors import CorpusError
-from facecast.evaluation.reconstruct import ErrorPool
+from facecast.model.regions import ErrorPool
 from facecast.player.mp4 import write_mp4
 from facecast.corpus.synthetic import write_synthetic_corpus
 

@@ -3,76 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import os
 import sys
 
+from facecast.cli.args import emit, fraction, key_value, number_in, positive_int
 from facecast.errors import FacecastError
-
-
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}")
-    return value
-
-
-def _key_value(text: str) -> tuple[str, float]:
-    key, sep, value = text.partition("=")
-    try:
-        if not sep or not key:
-            raise ValueError
-        return key, float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected KEY=NUMBER, got {text!r}") from None
-
-
-def number_in(lo: float, hi: float, what: str, kind: type = float, above_lo: bool = False):
-    """An argparse type: a ``kind`` number in [lo, hi] (``above_lo``: in (lo, hi]), whose
-    error names ``what`` and the range. One checker for every numeric option of the CLI."""
-    interval = f"{'(' if above_lo else '['}{lo:g}, {hi:g}]"
-
-    def check(text: str):
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-        if not ((lo < value) if above_lo else (lo <= value)) or not value <= hi:
-            raise argparse.ArgumentTypeError(f"expected {what} in {interval}, got {text!r}")
-        return value
-
-    check.__name__ = what.replace(" ", "_")          # argparse names the type in its errors
-    return check
-
-
-_fraction = number_in(0, 1, "a number", above_lo=True)
-
-
-def json_safe(value):
-    """``value`` with every non-finite float replaced by None: JSON has no Infinity or NaN
-    (RFC 8259). A region no rendering touched, such as the eyes of a ``--points mouth``
-    model, has zero error and so no PSNR."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    return value
-
-
-def _emit(result: dict, as_json: bool) -> None:
-    """Print ``result`` as one JSON object, or as aligned ``key: value`` lines."""
-    if as_json:
-        print(json.dumps(json_safe(result), allow_nan=False))
-        return
-    width = max(len(k) for k in result)
-    for key, value in result.items():
-        print(f"{key:>{width}}: {value}")
 
 
 def cmd_build(args) -> int:
@@ -106,7 +41,7 @@ def cmd_build(args) -> int:
 def cmd_info(args) -> int:
     from facecast.model.modelio import load_model, model_info
 
-    _emit(model_info(load_model(args.model)), args.json)
+    emit(model_info(load_model(args.model)), args.json)
     return 0
 
 
@@ -117,7 +52,7 @@ def cmd_eval_reconstruct(args) -> int:
 
     model = load_model(args.model)
     corpus = open_corpus(args.corpus, clips=args.clips)
-    _emit(reconstruct(model, corpus, progress=not args.quiet, held_out=args.held_out), args.json)
+    emit(reconstruct(model, corpus, progress=not args.quiet, held_out=args.held_out), args.json)
     return 0
 
 
@@ -171,16 +106,16 @@ def make_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("build", help="build a combined model from a corpus")
     p.add_argument("corpus", help="corpus folder with video/, landmarks/ (and align/)")
     p.add_argument("-o", "--output", required=True, help="model file to write")
-    p.add_argument("--variance", type=_fraction, default=0.95,
+    p.add_argument("--variance", type=fraction, default=0.95,
                    help="fraction of the combined variance kept (default 0.95)")
-    p.add_argument("--count", type=_positive, default=None,
+    p.add_argument("--count", type=positive_int, default=None,
                    help="keep exactly this many combined parameters instead")
-    p.add_argument("--sub-variance", type=_fraction, default=None,
+    p.add_argument("--sub-variance", type=fraction, default=None,
                    help="fraction kept by the shape and appearance PCAs (default: --variance)")
     p.add_argument("--reference", default="mean", help="reference-shape plugin: mean | canonical | ...")
     p.add_argument("--enlarge", type=float, default=None,
                    help="canonical reference: eye and mouth magnification (default 1.5)")
-    p.add_argument("--clips", type=_positive, default=None, help="use only the first N clips")
+    p.add_argument("--clips", type=positive_int, default=None, help="use only the first N clips")
     p.add_argument("--labels", default=None,
                    help="build from only the (clip, frame) pairs listed in this file "
                         "(the format of labelled-50.txt)")
@@ -188,7 +123,7 @@ def make_parser() -> argparse.ArgumentParser:
                    help="appearance PCA method (default auto)")
     p.add_argument("--segments", default="whole",
                    help="segment-model plugin: whole (none) | mam (mouth and eyes) | ...")
-    p.add_argument("--segment-param", type=_key_value, action="append", default=None,
+    p.add_argument("--segment-param", type=key_value, action="append", default=None,
                    metavar="KEY=VALUE", help="a parameter of the segment model (repeatable)")
     p.add_argument("--points", default="all",
                    help="landmarks to model: all (the face) | mouth (nose base and lips, the "
@@ -211,12 +146,12 @@ def make_parser() -> argparse.ArgumentParser:
     e.add_argument("corpus")
     e.add_argument("--json", action="store_true", help="one JSON object")
     e.add_argument("--held-out", action="store_true", help="skip the clips the model was trained on")
-    e.add_argument("--clips", type=_positive, default=None, help="use only the first N clips")
+    e.add_argument("--clips", type=positive_int, default=None, help="use only the first N clips")
     e.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     e.set_defaults(func=cmd_eval_reconstruct)
     from facecast.cli.codec import add_commands, add_eval_codec  # the codec's commands (issue 4)
     add_eval_codec(esub)
-    from facecast.evaluation.segments import add_eval as add_eval_segments   # issue 6
+    from facecast.cli.segments import add_eval as add_eval_segments   # issue 6
     add_eval_segments(esub)
     # Each area adds its own commands from its own module (tracking, network, speech,
     # perceptual test), so that the CLI is not one long file.
@@ -230,17 +165,17 @@ def make_parser() -> argparse.ArgumentParser:
                    help="corpus folder (default ../shared/data/grid-s1, else a synthetic talker)")
     p.add_argument("-o", "--output", default="out", help="output folder (default out/)")
     p.add_argument("--synthetic", action="store_true", help="use the synthetic talker even if a corpus is found")
-    p.add_argument("--train-clips", type=_positive, default=20, help="clips to train on (default 20)")
-    p.add_argument("--variance", type=_fraction, default=0.95)
+    p.add_argument("--train-clips", type=positive_int, default=20, help="clips to train on (default 20)")
+    p.add_argument("--variance", type=fraction, default=0.95)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("figure1", help="the design paper's Figure 1: parameters against training images")
     p.add_argument("corpus")
     p.add_argument("-o", "--output", required=True, help="folder for figure1.csv and figure1.png")
-    p.add_argument("--sizes", type=_positive, nargs="+", default=None,
+    p.add_argument("--sizes", type=positive_int, nargs="+", default=None,
                    help="training-set sizes (default 50 100 200 500 1000 2000 5000 10000 all)")
-    p.add_argument("--repeats", type=_positive, default=20, help="random models per size (default 20)")
+    p.add_argument("--repeats", type=positive_int, default=20, help="random models per size (default 20)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_figure1)
@@ -262,8 +197,8 @@ def make_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("synthetic", help="write the synthetic talker corpus")
     p.add_argument("output")
-    p.add_argument("--clips", type=_positive, default=6)
-    p.add_argument("--frames", type=_positive, default=50)
+    p.add_argument("--clips", type=positive_int, default=6)
+    p.add_argument("--frames", type=positive_int, default=50)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_synthetic)
     add_commands(sub)

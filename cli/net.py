@@ -14,9 +14,7 @@ import sys
 import threading
 from pathlib import Path
 
-from facecast.cli.main import _positive, number_in
-from facecast.cli.codec import _frames_per_packet, _kbps  # the codec's checks
-from facecast.cli.codec import _seconds as _intra
+from facecast.cli.args import frames_per_packet, interval_seconds, kbit_rate, number_in, positive_int
 
 
 _speed = number_in(0.1, 100, "a speed factor")
@@ -28,7 +26,7 @@ _fps = number_in(1, 240, "frames per second")
 _port = number_in(0, 65535, "a TCP port (0: any free)", kind=int)
 
 
-def _seconds(text: str) -> float:
+def duration_seconds(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
@@ -84,13 +82,13 @@ def _curve_options(p, server: bool, client: bool) -> None:
 
 
 def cmd_serve(args) -> int:
-    from facecast.model.compact import load_any_model
+    from facecast.model.modelio import load_model
     from facecast.net.publisher import (VIDEO_SUFFIXES, Publisher, encoded_source, stream_source,
                                         tracked_video_source)
     from facecast.net.sockets import load_curve
     from facecast.params import ParamFileError
 
-    model = load_any_model(args.model)
+    model = load_model(args.model)
     path = Path(args.input)
     if not path.exists():
         raise ParamFileError(f"{path}: no such file or folder")
@@ -217,7 +215,7 @@ def cmd_keygen(args) -> int:
 
 
 def _size(text: str):
-    from facecast.cli.codec import _size as size
+    from facecast.cli.args import frame_size as size
     return size(text)
 
 
@@ -230,12 +228,12 @@ def add_commands(subparsers) -> None:
     p.add_argument("--bind", required=True, help="endpoint to bind, e.g. tcp://127.0.0.1:5555 "
                                                  "(tcp://127.0.0.1:* picks a free port)")
     p.add_argument("--loop", action="store_true", help="start again at the end, for ever")
-    p.add_argument("--kbps", type=_kbps, default=None, help="rate for a parameter file or corpus clip")
-    p.add_argument("--intra", type=_intra, default=0.5,
+    p.add_argument("--kbps", type=kbit_rate, default=None, help="rate for a parameter file or corpus clip")
+    p.add_argument("--intra", type=interval_seconds, default=0.5,
                    help="seconds between intra packets when encoding here (default 0.5; on lossy "
                         "links 0.04, every frame intra, with about twice the --kbps: "
                         "benchmarks/net_notes.md)")
-    p.add_argument("--frames-per-packet", type=_frames_per_packet, default=1,
+    p.add_argument("--frames-per-packet", type=frames_per_packet, default=1,
                    help="frames per packet when encoding here (default 1: one frame of latency)")
     p.add_argument("--clip", default=None, help="which clip of a corpus folder (default the first)")
     p.add_argument("--two-pass", action="store_true",
@@ -243,7 +241,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("--model-bind", default=None,
                    help="endpoint of the model service (default: the same host, a free port)")
     p.add_argument("--speed", type=_speed, default=1.0, help="send this many times faster (tests)")
-    p.add_argument("--warmup", type=_seconds, default=None,
+    p.add_argument("--warmup", type=duration_seconds, default=None,
                    help="seconds to wait (serving models) before the first packet")
     p.add_argument("--json", action="store_true", help="print what was sent, as JSON, at the end")
     _curve_options(p, server=True, client=False)
@@ -264,11 +262,11 @@ def add_commands(subparsers) -> None:
     p.add_argument("--connect", required=True, help="a publisher's or relay's endpoint")
     p.add_argument("-o", "--output", default=None, help="an mp4 to write, or - for raw rgb24 frames "
                                                         "on stdout (size in the JSON)")
-    p.add_argument("--frames", type=_positive, default=None, help="stop after N frames")
+    p.add_argument("--frames", type=positive_int, default=None, help="stop after N frames")
     p.add_argument("--fps", type=_fps, default=None, help="output frame rate (default the stream's)")
     p.add_argument("--interp", default="linear",
                    help="interpolation plugin: hold | linear | cubic | catmull-rom | ... (default linear)")
-    p.add_argument("--jitter", type=_positive, default=3, help="jitter buffer in frames (default 3)")
+    p.add_argument("--jitter", type=positive_int, default=3, help="jitter buffer in frames (default 3)")
     p.add_argument("--view", type=_port, default=None,
                    help="serve a live view on http://127.0.0.1:PORT/ (0: any free port)")
     p.add_argument("--json", action="store_true", help="print one JSON summary at the end")
@@ -277,11 +275,11 @@ def add_commands(subparsers) -> None:
     p.add_argument("--model-endpoint", default=None, help="model service (default: from the stream)")
     p.add_argument("--size", type=_size, default=None,
                    help="canvas WxH in stream coordinates (default: a crop around the first face)")
-    p.add_argument("--timeout", type=_seconds, default=None, help="stop after this many seconds")
+    p.add_argument("--timeout", type=duration_seconds, default=None, help="stop after this many seconds")
     p.add_argument("--speed", type=_speed, default=1.0, help="run the display clock faster (tests)")
     p.add_argument("--simulate-loss", type=_loss, default=0.0,
                    help="drop this share of packets on arrival (measurements)")
-    p.add_argument("--loss-burst", type=_positive, default=1, help="simulated losses come in bursts of N")
+    p.add_argument("--loss-burst", type=positive_int, default=1, help="simulated losses come in bursts of N")
     p.add_argument("--loss-seed", type=int, default=0)
     _curve_options(p, server=False, client=True)
     p.set_defaults(func=cmd_play)

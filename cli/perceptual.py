@@ -13,14 +13,14 @@ import json
 import sys
 from pathlib import Path
 
-from facecast.cli.main import _positive, number_in
+from facecast.cli.args import number_in, positive_int
 
 
 _port = number_in(0, 65535, "a port number (0: any free)", kind=int)
 
 
 def _levels(text: str) -> int:
-    value = _positive(text)
+    value = positive_int(text)
     if not 3 <= value <= 201:
         raise argparse.ArgumentTypeError(f"expected 3..201 levels, got {text!r}")
     return value
@@ -109,11 +109,11 @@ def _common(p, clips_default: int, levels_default: int) -> None:
                         "objective adds kbps1,kbps4)")
     p.add_argument("--degradations", type=_names, default=None,
                    help="comma-separated degradation plugins (default: all registered)")
-    p.add_argument("--clips", type=_positive, default=clips_default,
+    p.add_argument("--clips", type=positive_int, default=clips_default,
                    help=f"held-out clips used (default {clips_default})")
     p.add_argument("--levels", type=_levels, default=levels_default,
                    help=f"rungs of the degradation ladder from 0 to 1 (default {levels_default})")
-    p.add_argument("--frames", type=_positive, default=None, help="only the first N frames of a clip")
+    p.add_argument("--frames", type=positive_int, default=None, help="only the first N frames of a clip")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 
 
@@ -127,7 +127,7 @@ def add_commands(subparsers) -> None:
     s.add_argument("--port", type=_port, required=True, help="TCP port on 127.0.0.1 (0: any free)")
     s.add_argument("--db", default=None, help="SQLite answer database (default perceptual.sqlite)")
     s.add_argument("--media", default=None, help="folder of pre-rendered movies (default DB.media)")
-    s.add_argument("--repeats", type=_positive, default=3, help="times each test is shown (default 3)")
+    s.add_argument("--repeats", type=positive_int, default=3, help="times each test is shown (default 3)")
     s.set_defaults(func=cmd_serve)
 
     r = sub.add_parser("report", help="Figure 3 from the stored answers: CSV and PNG")

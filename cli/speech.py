@@ -6,7 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from facecast.cli.main import _emit, _positive, number_in
+from facecast.cli.args import emit, number_in, positive_int
 from facecast.errors import FacecastError
 
 
@@ -20,7 +20,7 @@ CACHE = "out/speech/cache"
 _rate = number_in(0.1, 10, "a speaking rate")
 
 
-_seconds = number_in(0, 60, "seconds")
+interval_seconds = number_in(0, 60, "seconds")
 
 
 def cmd_align(args) -> int:
@@ -42,7 +42,7 @@ def cmd_align(args) -> int:
                               rounds=args.rounds, mix_rounds=args.mix_rounds, n_mix=args.mixtures,
                               method=args.method)
     result.update(bilabial_shares(corpus, args.output))
-    _emit(result, args.json)
+    emit(result, args.json)
     return 0
 
 
@@ -157,9 +157,9 @@ def cmd_eval_synth(args) -> int:
     if args.video:
         result["video"] = side_by_side(model, corpus, keep, args.video, args.video_clips)
     if args.json:
-        _emit(result, True)
+        emit(result, True)
     else:
-        _emit({k: (json.dumps(v) if isinstance(v, dict) else v) for k, v in result.items()}, False)
+        emit({k: (json.dumps(v) if isinstance(v, dict) else v) for k, v in result.items()}, False)
     return 0
 
 
@@ -170,10 +170,10 @@ def add_commands(subparsers) -> None:
     p.add_argument("-o", "--output", required=True, help="folder for <clip>.TextGrid")
     p.add_argument("--method", default="baum-welch", choices=["baum-welch", "viterbi", "even-split"],
                    help="HMM re-estimation (default baum-welch), or the even-split baseline (no HMM)")
-    p.add_argument("--rounds", type=_positive, default=6, help="rounds with one Gaussian per state (default 6)")
+    p.add_argument("--rounds", type=positive_int, default=6, help="rounds with one Gaussian per state (default 6)")
     p.add_argument("--mix-rounds", type=int, default=4, help="rounds with mixtures (default 4)")
-    p.add_argument("--mixtures", type=_positive, default=2, help="Gaussians per state in the end (default 2)")
-    p.add_argument("--clips", type=_positive, default=None, help="use only the first N clips")
+    p.add_argument("--mixtures", type=positive_int, default=2, help="Gaussians per state in the end (default 2)")
+    p.add_argument("--clips", type=positive_int, default=None, help="use only the first N clips")
     p.add_argument("--hmm", default=None,
                    help="align with these phone HMMs (from --save-hmm) instead of training on "
                         "the corpus: new sentences of a talker with the HMMs of its corpus")
@@ -205,7 +205,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("--audio", default=None, help="audio file to mux into the mp4")
     p.add_argument("--rate", type=_rate, default=1.0,
                    help="speaking rate for text (default 1; 2 = twice as fast); --timing is used as given")
-    p.add_argument("--pause", type=_seconds, default=0.3, help="silence before and after, seconds (default 0.3)")
+    p.add_argument("--pause", type=interval_seconds, default=0.3, help="silence before and after, seconds (default 0.3)")
     p.add_argument("--spell-unknown", action="store_true",
                    help="read words missing from the dictionary letter by letter (else an error)")
     p.add_argument("--face", nargs=2, metavar=("FACE_MODEL", "FACE_INVENTORY"), default=None,
@@ -222,12 +222,12 @@ def add_eval(eval_subparsers) -> None:
     e.add_argument("inventory")
     e.add_argument("corpus")
     e.add_argument("--align", default=None, help="TextGrids of the held-out clips (default: the inventory's)")
-    e.add_argument("--clips", type=_positive, default=None, help="only the first N held-out clips")
+    e.add_argument("--clips", type=positive_int, default=None, help="only the first N held-out clips")
     e.add_argument("--no-render", action="store_true", help="skip mouth_nme and PSNR (no rendering)")
     e.add_argument("--include-inventory-clips", action="store_true",
                    help="also synthesise the clips the inventory was built from (default: held-out only)")
     e.add_argument("--video", default=None, help="also write real | synthesised of held-out clips to this mp4")
-    e.add_argument("--video-clips", type=_positive, default=4, help="clips in the video (default 4)")
+    e.add_argument("--video-clips", type=positive_int, default=4, help="clips in the video (default 4)")
     e.add_argument("--cache", default=CACHE, help=f"parameter cache folder (default {CACHE})")
     e.add_argument("--json", action="store_true", help="one JSON object")
     e.add_argument("-q", "--quiet", action="store_true", help="no progress")

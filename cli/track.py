@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from facecast.cli.main import _emit, _fraction, _positive
+from facecast.cli.args import emit, fraction, positive_int
 
 
 def _fitting(model, model_path, corpus, progress: bool):
@@ -32,7 +32,7 @@ def cmd_track(args) -> int:
         start = first_face(args.start)
     summary = track_video(model, fitting, args.video, args.output, threshold=args.threshold,
                           progress=not args.quiet, start=start)
-    _emit(summary, args.json)
+    emit(summary, args.json)
     return 0
 
 
@@ -42,7 +42,7 @@ def cmd_bootstrap(args) -> int:
     summary = bootstrap(args.corpus, args.labels, args.output, work=args.work,
                         variance=args.variance, threshold=args.threshold,
                         build_clips=args.build_clips, progress=not args.quiet)
-    _emit(summary, args.json)
+    emit(summary, args.json)
     return 0
 
 
@@ -69,12 +69,12 @@ def cmd_eval_track(args) -> int:
     chosen = held_out_clips(model, corpus, held_out=not args.all, clips=args.clips)
     result = evaluate_tracking(model, fitting, chosen, threshold=args.threshold,
                                progress=not args.quiet)
-    _emit(result, args.json)
+    emit(result, args.json)
     return 0
 
 
 def _threshold(p) -> None:
-    p.add_argument("--threshold", type=_fraction, default=0.5,
+    p.add_argument("--threshold", type=fraction, default=0.5,
                    help="fit quality below which a frame is lost and the detector restarts (default 0.5)")
 
 
@@ -101,8 +101,8 @@ def add_commands(subparsers) -> None:
     p.add_argument("-o", "--output", required=True, help="the full model to write")
     p.add_argument("--work", default=None,
                    help="folder for the tracked corpus (default OUTPUT with suffix .work)")
-    p.add_argument("--variance", type=_fraction, default=0.95)
-    p.add_argument("--build-clips", type=_positive, default=None,
+    p.add_argument("--variance", type=fraction, default=0.95)
+    p.add_argument("--build-clips", type=positive_int, default=None,
                    help="build the full model from the first N tracked clips only (the rest stay held out)")
     _threshold(p)
     p.add_argument("--json", action="store_true", help="one JSON object")
@@ -113,7 +113,7 @@ def add_commands(subparsers) -> None:
                               help="iBUG .pts files or an OpenFace CSV -> landmarks .npy (corpus format)")
     p.add_argument("source", help="a .pts file, a folder of .pts files, or an OpenFace .csv")
     p.add_argument("-o", "--output", required=True, help=".npy to write: float32 (frames, 68, 2)")
-    p.add_argument("--frames", type=_positive, default=None,
+    p.add_argument("--frames", type=positive_int, default=None,
                    help="pad with NaN rows (no face) to this many frames")
     p.set_defaults(func=cmd_import_landmarks)
 
@@ -124,7 +124,7 @@ def add_eval(eval_subparsers) -> None:
     e.add_argument("model")
     e.add_argument("corpus")
     e.add_argument("--json", action="store_true", help="one JSON object")
-    e.add_argument("--clips", type=_positive, default=None,
+    e.add_argument("--clips", type=positive_int, default=None,
                    help="evaluate only the first N clips (after skipping the training clips)")
     e.add_argument("--all", action="store_true",
                    help="include the model's training clips (default: held out only)")

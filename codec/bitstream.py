@@ -32,6 +32,7 @@ from facecast.codec.quantise import (MAX_OFFSET_CODE, N_CLASSES, OFFSET_UNIT, RH
                                      STEP_TABLE, class_of_variance, predicted_class,
                                      reconstruct, rice_bits)
 from facecast.errors import BitstreamError
+from facecast.params import FrameParams
 
 MAGIC = b"FCST"
 VERSION = 1
@@ -68,22 +69,6 @@ _INITIAL_CONTEXTS = (entropy.class_contexts() + entropy.class_contexts()
 def initial_contexts() -> list[int]:
     """Every context at its starting probability: the state an intra packet resets to."""
     return list(_INITIAL_CONTEXTS)
-
-
-@dataclass(frozen=True, eq=False)
-class FrameParams:
-    """One frame's parameters: pts in frame periods, pose (a, b, tx, ty), c (n_c,).
-
-    ``segments`` holds, for each segment of a multi-segment model in model order,
-    that segment's weights (a 1-D array) if the segment is open in this frame, or
-    None if it is closed (the whole-face model then renders it). Empty for a stream
-    without segments; an encoder treats missing trailing entries as closed.
-    """
-
-    pts: int
-    pose: np.ndarray
-    c: np.ndarray
-    segments: tuple = ()
 
 
 @dataclass(frozen=True)

@@ -34,10 +34,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from facecast.codec import entropy
-from facecast.codec.bitstream import (CTX_FRAMES, CTX_GAP, CTX_Q_CHANGE, CTX_SEGMENT_OPEN,
-                                      MAX_FRAMES_PER_PACKET, N_POSE, PTS_K, VALUE_LIMIT, FrameParams,
-                                      Packet, StreamHeader, StreamTables, component_names,
-                                      initial_contexts)
+from facecast.codec.bitstream import (CTX_FRAMES, CTX_GAP, CTX_Q_CHANGE, CTX_SEGMENT_OPEN, MAX_FRAMES_PER_PACKET, N_POSE, PTS_K, VALUE_LIMIT, Packet, StreamHeader, StreamTables, component_names, initial_contexts)
+from facecast.params import FrameParams
 from facecast.codec.quantise import STEP_CODES, reconstruct
 from facecast.errors import BitstreamError
 

@@ -35,12 +35,12 @@ from fractions import Fraction
 
 import numpy as np
 
-from facecast.codec.bitstream import (N_POSE, FrameParams, SegmentCoding, StreamHeader,
-                                      segment_variances_of)
+from facecast.codec.bitstream import N_POSE, SegmentCoding, StreamHeader, segment_variances_of
 from facecast.codec.encoder import EncoderSettings, encode_all, stream_file_bytes
 from facecast.codec.quantise import (OFFSET_UNIT, RHO, STEP_TABLE, class_of_spread,
                                      nearest_step_code)
 from facecast.errors import BitstreamError
+from facecast.params import Sequence
 
 # Without a sample, c predictors default to GRID's measured profile: the first few
 # components (slow head and jaw motion) drift, the rest are nearly white at 25 fps.
@@ -49,34 +49,12 @@ DEFAULT_RHO_CODE = 1
 DEFAULT_OFFSET_CODE = 4            # reconstruct nonzero indices 1/16 step nearer zero
 DEFAULT_RDO = 1.5                  # the encoder's RD multiplier (about 2 ln 2 in theory, tuned)
 RATE_MARGIN = 0.995                # aim this far below the target: a two-pass plan measures its rate exactly
-
-
-@dataclass(frozen=True, eq=False)
-class Sequence:
-    """Parameters of one clip: pose (n, 4) and c (n, t), at ``pts`` (default 0..n-1).
-
-    ``duration`` is the clip's length in frame periods (default: to its last pts),
-    which the rate is measured over. ``segments``, for a multi-segment model, holds
-    per frame a tuple with each segment's weights, or None where it is closed.
-    """
-
-    pose: np.ndarray
-    c: np.ndarray
-    pts: np.ndarray | None = None
-    duration: int | None = None
-    segments: list | None = None
-
-    def frames(self) -> list[FrameParams]:
-        pts = range(len(self.pose)) if self.pts is None else [int(p) for p in self.pts]
-        segs = self.segments
-        return [FrameParams(p, self.pose[i], self.c[i], () if segs is None else tuple(segs[i]))
-                for i, p in enumerate(pts)]
-
-    @property
-    def n_periods(self) -> int:
-        if self.duration is not None:
-            return self.duration
-        return len(self.pose) if self.pts is None else int(self.pts[-1]) + 1
+# The real codec (codec/encoder.py: dead-zone rounding, RDO, intra at each opening)
+# keeps less of a segment residual than water-filling predicts; on validation clips
+# (a 20-clip model, clips 21-24, 2 kbit/s) doubling the segment weights' distortion
+# weight gave the best face PSNR (+0.10 dB against +0.08 at 1x and +0.04 at 4x;
+# benchmarks/segments_notes.md). Used only by segment_distortion_weights.
+CODEC_WEIGHT_FACTOR = 2.0
 
 
 # ---------------------------------------------------------------- what an error costs
@@ -92,7 +70,7 @@ def sensitivities(model, n_faces: int = 2, seed: int = 0) -> np.ndarray:
     random c at 0.7 of its standard deviations) rendered onto grey at the pose
     that places the reference shape at its own scale; each parameter moved by
     +-epsilon; the mean squared change over the face region (the landmarks' hull
-    shrunk by 3 px, as facecast.evaluation.reconstruct defines it) over epsilon**2.
+    shrunk by 3 px, as facecast.model.regions defines it) over epsilon**2.
 
     Pose moves are small (half a pixel for tx, ty; 1 % of the scale for a, b):
     on GRID this gives tx 27 and ty 46 per pixel**2, within 10 % of the same
@@ -108,7 +86,7 @@ def sensitivities(model, n_faces: int = 2, seed: int = 0) -> np.ndarray:
         return _SENSITIVITY_CACHE[key].copy()
     from facecast.model.combined import render
     from facecast.model.procrustes import align_similarity
-    from facecast.evaluation.reconstruct import hull_mask
+    from facecast.model.regions import hull_mask
 
     pad = 8
     h, w = model.reference.size
@@ -153,16 +131,25 @@ def distortion_weights(model) -> np.ndarray:
 def segment_distortion_weights(model) -> tuple[float, ...]:
     """Face-region pixel MSE per unit squared error of each segment's weights.
 
-    A model may say (``segment_mse_weights``, e.g. measured by rendering); otherwise
-    c's weight stands in: a segment's appearance basis is orthonormal over its own
-    reference pixels, sampled at the face reference's density, so a unit of weight
-    moves about as much pixel energy as a unit of c.
+    For a model with segment sub-models (a MAM): c's measured weight
+    (:func:`sensitivities`) times the segment's mean relative sensitivity
+    (``segments.relative_sensitivities``), times ``CODEC_WEIGHT_FACTOR``, times the
+    segment's importance (its plugin's choice: how much viewers look at it).
+    Otherwise (a codec model, which keeps no sub-models) c's weight stands in: a
+    segment's appearance basis is orthonormal over its own reference pixels, sampled
+    at the face reference's density, so a unit of weight moves about as much pixel
+    energy as a unit of c.
     """
     n = len(segment_variances_of(model))
-    given = getattr(model, "segment_mse_weights", None)
-    if given is not None and len(given) == n:
-        return tuple(float(w) for w in given)
-    return (float(sensitivities(model)[N_POSE]),) * n
+    c_weight = float(sensitivities(model)[N_POSE])
+    segments = getattr(model, "segments", ())
+    if len(segments) == n and all(hasattr(s, "importance") for s in segments):
+        from facecast.model.segments import relative_sensitivities
+
+        weight = c_weight * CODEC_WEIGHT_FACTOR
+        return tuple(weight * s.importance * float(np.mean(r))
+                     for s, r in zip(segments, relative_sensitivities(model)))
+    return (c_weight,) * n
 
 
 # ---------------------------------------------------------------- water-filling and the bound

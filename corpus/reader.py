@@ -672,3 +672,15 @@ def read_labelled_list(path: str | Path) -> list[tuple[str, int]]:
             raise CorpusError(f"{path}:{n}: bad line {line.strip()!r}: {e}") from None
         out.append((parts[0], index))
     return out
+
+
+def held_out_corpus(model, corpus: Corpus, limit: int | None = None) -> Corpus:
+    """The clips of ``corpus`` the model was not trained on (``model.meta["clips"]``), the first ``limit``.
+
+    The one definition of "held out" that every evaluation uses."""
+    trained = set(model.meta.get("clips", []))
+    clips = tuple(c for c in corpus.clips if c.name not in trained)[:limit]
+    if not clips:
+        raise CorpusError(f"{corpus.root}: no held-out clips; the model was trained on all "
+                          f"{len(trained)} clips it names")
+    return Corpus(corpus.root, clips)

@@ -6,7 +6,7 @@ second is fitted into the budget; or one plan from training clips for all, with
 the live limiter); encode; write the stream file's bytes; decode those bytes with
 the reference decoder; render the decoded and the unquantised parameters; pool
 face-region errors against the original frames exactly as ``facecast eval
-reconstruct`` does (facecast.evaluation.reconstruct: the frame's own landmarks' hull shrunk by
+reconstruct`` does (facecast.model.regions: the frame's own landmarks' hull shrunk by
 3 px). The rendered face is composited onto the original frame, as in ``eval
 reconstruct``, so both PSNRs measure the face alone and compare with it.
 """
@@ -14,69 +14,24 @@ reconstruct``, so both PSNRs measure the face alone and compare with it.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
 from facecast.codec.bitstream import Decoder, split_stream, stream_bytes
 from facecast.codec.encoder import encode_all
-from facecast.model.combined import Model, project, render
-from facecast.codec.ratecontrol import (Sequence, distortion_weights, fit_rho_codes, plan_stream,
-                                        plan_two_pass, rd_bound, window_bytes)
+from facecast.model.combined import Model, render
+from facecast.codec.ratecontrol import (distortion_weights, fit_rho_codes, plan_stream, plan_two_pass, rd_bound, window_bytes)
+from facecast.params import Sequence
 from facecast.codec.quantise import RHO
-from facecast.corpus.reader import Clip, Corpus, iter_labelled_frames, iter_video, read_landmarks
+from facecast.corpus.reader import Corpus
 from facecast.errors import CorpusError
 from facecast.model.segments import render_with_segments, sequence_with_segments
-from facecast.evaluation.reconstruct import ErrorPool, finite_or_none, held_out_corpus
-from facecast.evaluation.segments import Sharpness, add_sharpness
+from facecast.model.regions import ErrorPool, finite_or_none
+from facecast.corpus.reader import held_out_corpus
+from facecast.evaluation.sharpness import Sharpness, add_sharpness
 from facecast.progress import track
-
-
-@dataclass(frozen=True, eq=False)
-class ClipParams:
-    """One clip's frames (kept for rendering), landmarks and parameters."""
-
-    clip: Clip
-    images: list[np.ndarray]
-    landmarks: list[np.ndarray]
-    sequence: Sequence          # pts = frame index; frames without landmarks are gaps
-
-
-def clip_params(model: Model, corpus: Corpus, keep_images: bool = True):
-    """Yield a ClipParams per clip of ``corpus``, one clip in memory at a time."""
-    for clip in corpus.clips:
-        images, lms, poses, cs, pts = [], [], [], [], []
-        for _name, index, image, landmarks in iter_labelled_frames(Corpus(corpus.root, (clip,)),
-                                                                    progress=False):
-            pose, c = project(model, image, landmarks)
-            poses.append(pose)
-            cs.append(c)
-            pts.append(index)
-            lms.append(landmarks)
-            if keep_images:
-                images.append(image)
-        if poses:
-            yield ClipParams(clip, images, lms, Sequence(np.array(poses), np.array(cs), np.array(pts),
-                                                         len(read_landmarks(clip))))
-
-
-def tracked_clip_params(model: Model, corpus: Corpus, fitting, keep_images: bool = True):
-    """Like ``clip_params``, but pose and c come from tracking each clip's video from
-    scratch (issue 3's tracker); the corpus landmarks only choose the frames scored and
-    their face region. Every frame is tracked, so each starts from the one before."""
-    from facecast.track.video import track_frames
-
-    for clip in corpus.clips:
-        video = list(iter_video(clip))
-        truth = read_landmarks(clip)
-        tracked = track_frames(model, fitting, video)
-        rows = [i for i in range(min(len(tracked), len(truth))) if np.all(np.isfinite(truth[i]))]
-        if not rows:
-            continue
-        seq = Sequence(np.array([tracked[i].pose for i in rows]), np.array([tracked[i].c for i in rows]),
-                       np.array(rows), len(truth))
-        yield ClipParams(clip, [video[i] for i in rows] if keep_images else [],
-                         [truth[i] for i in rows], seq)
+from facecast.model.clips import ClipParams, clip_params
+from facecast.track.video import tracked_clip_params
 
 
 def rd_bounds(model: Model, seq: Sequence, distortion: float) -> tuple[float, float]:

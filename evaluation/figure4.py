@@ -24,16 +24,16 @@ import numpy as np
 
 from facecast.model.combined import Model, project, render
 from facecast.model.segments import is_open, openness, render_with_segments, segment_weights
-from facecast.corpus.reader import Corpus, iter_labelled_frames
+from facecast.corpus.reader import Corpus, held_out_corpus, iter_labelled_frames
 from facecast.errors import CorpusError, ModelError
-from facecast.evaluation.segments import (first_components, held_out_clips, need_whole_model, standin_plan,
+from facecast.evaluation.segments import (first_components, need_whole_model, standin_plan,
                                     standin_quantise, standin_segment_weights)
 
 
 def pick_frame(model: Model, corpus: Corpus, clip: str | None, frame: int | None):
     """(clip name, index, image, landmarks): the given frame, or the widest-open mouth of a clip."""
     if clip is None:
-        clip = held_out_clips(model, corpus, 1).clips[0].name
+        clip = held_out_corpus(model, corpus, 1).clips[0].name
     chosen = [c for c in corpus.clips if c.name == clip]
     if not chosen:
         raise CorpusError(f"{corpus.root}: no clip {clip!r}")

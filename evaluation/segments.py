@@ -11,7 +11,7 @@ nothing else), so this compares the two models on identical frames. The built-in
 mean), so for it "whole" is ``--whole-model`` with its c cut to the MAM's t
 components (the combined PCAs are nested), and ``--whole-model`` is required.
 
-Figures per configuration: face, mouth and eyes PSNR (facecast.evaluation.reconstruct's
+Figures per configuration: face, mouth and eyes PSNR (facecast.model.regions'
 regions and pooling) and the mouth sharpness ratio: the mean gradient magnitude
 (Sobel, grey levels) inside the inner-lip polygon (points 60-67) of the frames
 whose mouth is open, of the rebuilt frame over the original's (1.0: as sharp as
@@ -43,22 +43,21 @@ Configurations:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from facecast.model.combined import Model, project, render
-from facecast.model.segments import (is_open, openness, owns_pixels, relative_sensitivities,
+from facecast.model.segments import (is_open, owns_pixels, relative_sensitivities,
                                      render_with_segments, segment_weights)
 from facecast.corpus.reader import Corpus, iter_labelled_frames
 from facecast.errors import CorpusError, ModelError
-from facecast.evaluation.reconstruct import ErrorPool, held_out_corpus
-from facecast.plugins.segments import INNER_LIP
+from facecast.model.regions import ErrorPool
+from facecast.corpus.reader import held_out_corpus
+from facecast.evaluation.sharpness import Sharpness, add_sharpness
 
 DEFAULT_KBPS = (1.0, 2.0, 4.0)
 # The mouth's openness rule when the model has no mouth segment (plugins.segments "mam").
-MOUTH_GAPS, MOUTH_WIDTH, MOUTH_OPEN = ((61, 67), (62, 66), (63, 65)), (60, 64), 0.12
 
 
 # ---------------------------------------------------------------- the stand-in quantiser
@@ -152,50 +151,9 @@ def standin_quantise(plan: StandInPlan, c: np.ndarray, weights: list[np.ndarray 
     return cq, wq
 
 
-# ---------------------------------------------------------------- sharpness
-
-
-@dataclass
-class Sharpness:
-    """Gradient magnitude summed inside the open mouth, of each rebuild and of the original
-    frames it was measured on (per rebuild, so that measuring one frame at several rates
-    counts the original once per rate, as the rebuilds are)."""
-
-    rebuilt: dict[str, float] = field(default_factory=dict)
-    original: dict[str, float] = field(default_factory=dict)
-    frames: int = 0
-
-    def ratio(self, name: str) -> float:
-        base = self.original.get(name, 0.0)
-        return self.rebuilt.get(name, 0.0) / base if base else float("nan")
-
-
-def _gradient(image: np.ndarray) -> np.ndarray:
-    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).astype(np.float32)
-    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
-    return np.sqrt(gx * gx + gy * gy)
-
-
-def mouth_is_open(model: Model, landmarks: np.ndarray) -> bool:
-    for s in model.segments:
-        if s.name == "mouth":
-            return openness(s, landmarks) > s.threshold
-    gaps = np.mean([np.linalg.norm(landmarks[a] - landmarks[b]) for a, b in MOUTH_GAPS])
-    width = np.linalg.norm(landmarks[MOUTH_WIDTH[0]] - landmarks[MOUTH_WIDTH[1]])
-    return bool(width > 0 and gaps / width > MOUTH_OPEN)
-
-
-def inner_mouth_mask(landmarks: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    mask = np.zeros(size, dtype=np.uint8)
-    cv2.fillPoly(mask, [np.round(landmarks[list(INNER_LIP)] * 16).astype(np.int32)], 1, cv2.LINE_8, 4)
-    return mask.astype(bool)
-
-
 # ---------------------------------------------------------------- the measurement
 
 
-held_out_clips = held_out_corpus      # the project's one definition (facecast.evaluation.reconstruct)
 
 
 def eval_segments(model: Model, corpus: Corpus, kbps: tuple[float, ...] = DEFAULT_KBPS,
@@ -213,7 +171,7 @@ def eval_segments(model: Model, corpus: Corpus, kbps: tuple[float, ...] = DEFAUL
     """
     if not model.segments:
         raise ModelError("eval segments: the model has no segments; build it with --segments mam")
-    corpus = held_out_clips(model, corpus, clips) if held_out else Corpus(corpus.root, corpus.clips[:clips])
+    corpus = held_out_corpus(model, corpus, clips) if held_out else Corpus(corpus.root, corpus.clips[:clips])
     t = model.t_combined
     k_total = sum(s.n_modes for s in model.segments)
     if whole_model is not None:
@@ -298,17 +256,6 @@ def eval_segments(model: Model, corpus: Corpus, kbps: tuple[float, ...] = DEFAUL
     }
 
 
-def add_sharpness(sharp: Sharpness, model: Model, image, lm, rebuilt: dict) -> None:
-    """Count one frame's mouth gradients (original and each rebuild) if its mouth is open."""
-    if mouth_is_open(model, lm):
-        mask = inner_mouth_mask(lm, image.shape[:2])
-        original = float(_gradient(image)[mask].sum())
-        for name, out in rebuilt.items():
-            sharp.rebuilt[name] = sharp.rebuilt.get(name, 0.0) + float(_gradient(out)[mask].sum())
-            sharp.original[name] = sharp.original.get(name, 0.0) + original
-        sharp.frames += 1
-
-
 def _measure(pools: dict, sharp: Sharpness, image, lm, rebuilt: dict, model) -> None:
     for name, out in rebuilt.items():
         pools[name].add(image, out, lm)
@@ -337,7 +284,7 @@ def eval_segments_codec(model: Model, corpus: Corpus, whole_model: Model | None 
     render of the c the decoder holds, so it is encoded twice: once to learn the
     decoded c, then with the weights recomputed against it (same plan).
     """
-    from facecast.codec.ratecontrol import Sequence
+    from facecast.params import Sequence
     from facecast.corpus.reader import read_landmarks
     from facecast.progress import track
 
@@ -345,7 +292,7 @@ def eval_segments_codec(model: Model, corpus: Corpus, whole_model: Model | None 
         raise ModelError("eval segments: the model has no segments; build it with --segments mam")
     need_whole_model(model, whole_model, "eval segments --codec")
     wm = model if whole_model is None else whole_model
-    corpus = held_out_clips(model, corpus, clips)
+    corpus = held_out_corpus(model, corpus, clips)
     names = [f"{side}@{r:g}" for r in kbps for side in ("whole", "mam")]
     pools = {n: ErrorPool() for n in names}
     sharp = Sharpness(rebuilt={n: 0.0 for n in names})
@@ -426,61 +373,3 @@ def summary_rows(result: dict) -> list[dict]:
                      "eyes_gain_db": round(res[m]["eyes_psnr_db"] - res[w]["eyes_psnr_db"], 3),
                      "face_gain_db": round(res[m]["psnr_db"] - res[w]["psnr_db"], 3)})
     return rows
-
-
-# ---------------------------------------------------------------- the command
-
-
-def add_eval(esub) -> None:
-    from facecast.cli.main import _positive
-
-    e = esub.add_parser("segments", help="whole against multi-segment (mam): PSNR by region, "
-                                         "mouth sharpness, at equal rate and size")
-    e.add_argument("model", help="a model built with --segments mam (or another segment plugin)")
-    e.add_argument("corpus")
-    e.add_argument("--kbps", type=float, nargs="+", default=list(DEFAULT_KBPS),
-                   help="total rates for the stand-in quantiser (default 1 2 4)")
-    e.add_argument("--whole-model", default=None,
-                   help="a whole-face model of the same clips built with --count t + K "
-                        "(the equal-parameter comparison, and the whole side at each rate)")
-    e.add_argument("--importance", type=float, default=1.0,
-                   help="weight of segment pixels in the stand-in's allocation (default 1: face MSE)")
-    e.add_argument("--clips", type=_positive, default=None, help="only the first N held-out clips")
-    e.add_argument("--frame-step", type=_positive, default=1, help="every k-th frame only")
-    e.add_argument("--codec", action="store_true",
-                   help="code through the real bitstream instead of the stand-in quantiser "
-                        "(two-pass per clip; slow: use --clips)")
-    e.add_argument("--json", action="store_true", help="one JSON object")
-    e.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
-    e.set_defaults(func=cmd_eval_segments)
-
-
-def cmd_eval_segments(args) -> int:
-    from facecast.cli.main import _emit
-    from facecast.model.modelio import load_model
-    from facecast.corpus.reader import open_corpus
-
-    if any(not (r > 0 and math.isfinite(r)) for r in args.kbps):
-        raise ModelError(f"--kbps: rates must be positive, got {args.kbps}")
-    if not (args.importance > 0 and math.isfinite(args.importance)):
-        raise ModelError(f"--importance: must be positive, got {args.importance}")
-    model = load_model(args.model)
-    whole = None if args.whole_model is None else load_model(args.whole_model)
-    if args.codec:
-        result = eval_segments_codec(model, open_corpus(args.corpus), whole, tuple(args.kbps),
-                                     args.clips, progress=not args.quiet)
-    else:
-        result = eval_segments(model, open_corpus(args.corpus), kbps=tuple(args.kbps),
-                               whole_model=whole, clips=args.clips, progress=not args.quiet,
-                               frame_step=args.frame_step, importance=args.importance)
-    result["summary"] = summary_rows(result)
-    if args.json:
-        _emit(result, True)
-    else:
-        for row in result["summary"]:
-            print(f"{row['comparison']:>28}: face {row['psnr_db_whole']:.2f} -> {row['psnr_db_mam']:.2f}, "
-                  f"mouth {row['mouth_psnr_db_whole']:.2f} -> {row['mouth_psnr_db_mam']:.2f}, "
-                  f"eyes {row['eyes_psnr_db_whole']:.2f} -> {row['eyes_psnr_db_mam']:.2f} dB, "
-                  f"sharpness {row['mouth_sharpness_ratio_whole']:.3f} -> "
-                  f"{row['mouth_sharpness_ratio_mam']:.3f}")
-    return 0

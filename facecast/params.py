@@ -1,4 +1,9 @@
-"""Per-frame parameter files: the encoder's input and the tracker's output.
+"""Per-frame parameters, as every stage passes them, and their files.
+
+``FrameParams`` is one frame (pts, pose, c, segment weights); ``Sequence`` a clip of
+them at one frame rate, the time base declared once. The tracker and the synthesis
+make them, the encoder codes them, the decoder returns them, the player interpolates
+and renders them.
 
 A parameter file is an ``.npz`` (NumPy's zip of ``.npy`` arrays, readable without
 facecast and without pickle) holding, for n frames:
@@ -22,6 +27,52 @@ from pathlib import Path
 import numpy as np
 
 from facecast.errors import FacecastError
+
+
+@dataclass(frozen=True, eq=False)
+class FrameParams:
+    """One frame's parameters: pts in frame periods, pose (a, b, tx, ty), c (n_c,).
+
+    ``segments`` holds, for each segment of a multi-segment model in model order,
+    that segment's weights (a 1-D array) if the segment is open in this frame, or
+    None if it is closed (the whole-face model then renders it). Empty for a stream
+    without segments; an encoder treats missing trailing entries as closed.
+    """
+
+    pts: int
+    pose: np.ndarray
+    c: np.ndarray
+    segments: tuple = ()
+
+
+@dataclass(frozen=True, eq=False)
+class Sequence:
+    """Parameters of one clip: pose (n, 4) and c (n, t), at ``pts`` (default 0..n-1) in
+    periods of ``rate`` frames per second.
+
+    ``duration`` is the clip's length in frame periods (default: to its last pts),
+    which the rate is measured over. ``segments``, for a multi-segment model, holds
+    per frame a tuple with each segment's weights, or None where it is closed.
+    """
+
+    pose: np.ndarray
+    c: np.ndarray
+    pts: np.ndarray | None = None
+    duration: int | None = None
+    segments: list | None = None
+    rate: Fraction = Fraction(25)      # the time base: pts and duration count 1/rate s
+
+    def frames(self) -> list[FrameParams]:
+        pts = range(len(self.pose)) if self.pts is None else [int(p) for p in self.pts]
+        segs = self.segments
+        return [FrameParams(p, self.pose[i], self.c[i], () if segs is None else tuple(segs[i]))
+                for i, p in enumerate(pts)]
+
+    @property
+    def n_periods(self) -> int:
+        if self.duration is not None:
+            return self.duration
+        return len(self.pose) if self.pts is None else int(self.pts[-1]) + 1
 
 
 class ParamFileError(FacecastError, ValueError):

@@ -29,7 +29,7 @@ from facecast.plugins.reference import check_params, reference_shapes
 from facecast.progress import track
 
 # Border, in pixels, around the reference shape inside its texture: room for the
-# renderer's 4-pixel ring of edge copies (model._texture_fill).
+# renderer's 4-pixel ring of edge copies (combined.texture_fill).
 REFERENCE_MARGIN = 5
 
 

@@ -88,25 +88,6 @@ class Model:
         """Each segment's weight variances, in model order (empty without segments)."""
         return tuple(np.asarray(s.variances) for s in self.segments)
 
-    @property
-    def segment_mse_weights(self) -> tuple[float, ...] | None:
-        """Face-region MSE per unit squared of each segment's weights (None without segments).
-
-        For rate control: c's measured weight (ratecontrol.sensitivities) times the
-        segment's mean relative sensitivity (segments.relative_sensitivities), times
-        segments.CODEC_WEIGHT_FACTOR, times the segment's importance (its plugin's
-        choice: how much viewers look at it).
-        """
-        if not self.segments:
-            return None
-        from facecast.codec.bitstream import N_POSE
-        from facecast.codec.ratecontrol import sensitivities
-        from facecast.model.segments import CODEC_WEIGHT_FACTOR, relative_sensitivities
-
-        c_weight = float(sensitivities(self)[N_POSE]) * CODEC_WEIGHT_FACTOR
-        return tuple(c_weight * s.importance * float(np.mean(r))
-                     for s, r in zip(self.segments, relative_sensitivities(self)))
-
     @functools.cached_property
     def renderer(self) -> "Renderer":
         return Renderer(self)
@@ -201,7 +182,7 @@ class Renderer:
         self.shape_basis = model.shape_modes @ (q[:ts] / model.shape_weight)   # (2p, t)
         app_basis = (model.appearance_modes.astype(np.float64) @ q[ts:]).astype(np.float32)
         h, w = model.reference.size
-        mask_dst, ring_dst, ring_src = _texture_fill(model.reference)
+        mask_dst, ring_dst, ring_src = texture_fill(model.reference)
         order = np.argsort(mask_dst)      # write the texture in memory order
         # Rows of the folded basis arranged in texture order, so equation (2)
         # writes the texture with one sequential scatter; the ring around the mask
@@ -279,7 +260,7 @@ class Renderer:
         return out
 
 
-def _texture_fill(ref: ReferenceFrame, ring: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def texture_fill(ref: ReferenceFrame, ring: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Where the model pixels go in the flat texture, and the ring that pads them.
 
     Returns the flat texture index of every model pixel (in model order), the flat

@@ -21,7 +21,7 @@ Its arrays (beyond the model's reference and shape arrays, and combined_variance
 Meta ``source_model_id`` names the full model it came from. It is a model of its
 own: its id is its own content hash, and streams made with it name it.
 
-``load_compact`` returns a ``Model`` in which the appearance "modes" are the
+``facecast.model.modelio.load_model`` returns a ``Model`` in which the appearance "modes" are the
 folded basis and the combined modes are ``[Q_s; I]``: the same equation (2), so
 ``project``, ``instance`` and ``render`` work unchanged. (``Model`` documents its
 combined modes as orthonormal; no operation relies on it, but a cleaner change,
@@ -39,28 +39,9 @@ import os
 import numpy as np
 
 from facecast.model.combined import Model
-from facecast.model.modelfile import read_model_file, write_model_file
-from facecast.model.modelio import (check_finite, check_shape_and_reference, check_training,
-                                    reference_of)
-from facecast.errors import ModelError, ModelFileError
-
-FORMAT = "facecast-codec-model"
-CONTENT_VERSION = 1
-
-ARRAYS = {
-    "mean_shape": ("<f8", 2),
-    "shape_modes": ("<f8", 2),
-    "shape_variances": ("<f8", 1),
-    "shape_combined": ("<f8", 2),
-    "reference_points": ("<f8", 2),
-    "triangles": ("<i4", 2),
-    "pixels": ("<u2", 2),
-    "pixel_triangles": ("<u2", 1),
-    "appearance_mean": ("<f4", 1),
-    "appearance_basis": ("<f2", 2),
-    "combined_variances": ("<f8", 1),
-}
-
+from facecast.model.modelfile import write_model_file
+from facecast.model.modelio import CODEC_CONTENT_VERSION, CODEC_FORMAT
+from facecast.errors import ModelError
 
 def compact_arrays(model: Model, components: int | None = None) -> tuple[dict, dict]:
     """(meta, arrays) of the codec model of ``model``, keeping its first ``components`` c."""
@@ -83,7 +64,7 @@ def compact_arrays(model: Model, components: int | None = None) -> tuple[dict, d
     if np.abs(basis).max() >= 65504:
         raise ModelError("appearance basis out of float16 range")
     meta = dict(model.meta)
-    meta.update(format=FORMAT, content_version=CONTENT_VERSION, shape_weight=float(model.shape_weight),
+    meta.update(format=CODEC_FORMAT, content_version=CODEC_CONTENT_VERSION, shape_weight=float(model.shape_weight),
                 source_model_id=model.model_id, components=t)
     arrays = {
         "mean_shape": model.mean_shape.astype("<f8"),
@@ -108,52 +89,3 @@ def save_compact(model: Model, path: str | os.PathLike, components: int | None =
     """Write the codec model of ``model``; returns its id."""
     meta, arrays = compact_arrays(model, components)
     return write_model_file(path, meta, arrays)
-
-
-def _check(cond: bool, path, what: str) -> None:
-    if not cond:
-        raise ModelFileError(f"{path}: not a consistent facecast codec model: {what}")
-
-
-def load_compact(path: str | os.PathLike) -> Model:
-    """Read a codec model as a ``Model`` (see the module docstring for its form)."""
-    meta, a, model_id = read_model_file(path, expect=ARRAYS)
-    _check(meta.get("format") == FORMAT, path, f"meta 'format' is {meta.get('format')!r}")
-    _check(meta.get("content_version") == CONTENT_VERSION, path, "unknown content version")
-    w_s = meta.get("shape_weight")
-    _check(isinstance(w_s, float) and w_s > 0 and np.isfinite(w_s), path, "meta 'shape_weight'")
-    p, ts, n = check_shape_and_reference(a, path, _check)
-    basis = a["appearance_basis"]
-    t = basis.shape[1]
-    _check(a["shape_combined"].shape == (ts, t), path, "shape_combined must be (t_s, t)")
-    _check(basis.shape == (3 * n, t) and t >= 1 and a["appearance_mean"].shape == (3 * n,), path,
-           "appearance_basis must be (3N, t) and appearance_mean (3N,)")
-    _check(a["combined_variances"].shape == (t,), path, "combined_variances must be (t,)")
-    check_finite(a, path, _check)
-    poses, frames = check_training(a, meta, path, _check)
-    ref = reference_of(a, path)
-    # Equation (2) unchanged: appearance "modes" P_a Q_a, combined modes [Q_s; I].
-    combined = np.concatenate([a["shape_combined"], np.eye(t)], axis=0)
-    return Model(
-        mean_shape=np.array(a["mean_shape"]), shape_modes=np.array(a["shape_modes"]),
-        shape_variances=np.array(a["shape_variances"]), reference=ref,
-        appearance_mean=np.array(a["appearance_mean"]),
-        appearance_modes=basis.astype(np.float32),
-        appearance_variances=np.array(a["combined_variances"]), shape_weight=w_s,
-        combined_modes=combined, combined_variances=np.array(a["combined_variances"]),
-        meta=meta, model_id=model_id,
-        training_poses=poses, training_frames=frames)
-
-
-def load_any_model(path: str | os.PathLike) -> Model:
-    """A full model file or a codec model, whichever ``path`` holds."""
-    from facecast.model.modelio import load_model
-    try:
-        return load_model(path)
-    except ModelFileError as first:
-        try:
-            return load_compact(path)
-        except ModelFileError as second:
-            if "meta 'format'" in str(second):
-                raise first from None              # neither: the full model's complaint
-            raise

@@ -470,7 +470,15 @@ def read_model_file(
     except OSError as e:
         raise ModelFileError(f"{where}: cannot read model file: {e.strerror or e}") from e
     meta, arrays, model_id = _parse(data, where)
-    for name, (code, ndim) in required.items():
+    check_arrays(arrays, required, where)
+    return meta, arrays, model_id
+
+
+def check_arrays(arrays: Mapping[str, np.ndarray], expect: Mapping[str, tuple[Any, int | None]],
+                 where: str) -> None:
+    """Raise ModelFileError naming ``where`` unless every array ``expect`` names is present
+    with its dtype and ndim (``ndim`` None for any)."""
+    for name, (code, ndim) in _check_expect(expect).items():
         arr = arrays.get(name)
         if arr is None:
             raise ModelFileError(f"{where}: array {name!r} is missing (required: {code}, ndim {ndim})")
@@ -479,7 +487,6 @@ def read_model_file(
             raise ModelFileError(f"{where}: array {name!r} has dtype {have}, expected {code}")
         if ndim is not None and arr.ndim != ndim:
             raise ModelFileError(f"{where}: array {name!r} has ndim {arr.ndim}, expected {ndim}")
-    return meta, arrays, model_id
 
 
 def model_id_of(path: str | os.PathLike) -> str:

@@ -7,7 +7,7 @@ import os
 import numpy as np
 
 from facecast.model.combined import Model
-from facecast.model.modelfile import read_model_file, write_model_file
+from facecast.model.modelfile import check_arrays, read_model_file, write_model_file
 from facecast.model.warp import make_reference_frame
 from facecast.errors import ModelFileError
 
@@ -27,6 +27,23 @@ ARRAYS = {
     "appearance_modes": ("<f4", 2),
     "appearance_variances": ("<f8", 1),
     "combined_modes": ("<f8", 2),
+    "combined_variances": ("<f8", 1),
+}
+
+# The codec model (facecast.model.compact writes it): the folded basis in float16.
+CODEC_FORMAT = "facecast-codec-model"
+CODEC_CONTENT_VERSION = 1
+CODEC_ARRAYS = {
+    "mean_shape": ("<f8", 2),
+    "shape_modes": ("<f8", 2),
+    "shape_variances": ("<f8", 1),
+    "shape_combined": ("<f8", 2),
+    "reference_points": ("<f8", 2),
+    "triangles": ("<i4", 2),
+    "pixels": ("<u2", 2),
+    "pixel_triangles": ("<u2", 1),
+    "appearance_mean": ("<f4", 1),
+    "appearance_basis": ("<f2", 2),
     "combined_variances": ("<f8", 1),
 }
 
@@ -124,8 +141,12 @@ def reference_of(a: dict, path):
 
 
 def load_model(path: str | os.PathLike) -> Model:
-    """Read a model file, checking the hash, every array's dtype and the shapes that must agree."""
-    meta, a, model_id = read_model_file(path, expect=ARRAYS)
+    """Read any model file, a full model or a codec model (``facecast compact``), checking
+    the hash, every array's dtype and the shapes that must agree. The file is read once."""
+    meta, a, model_id = read_model_file(path)
+    if meta.get("format") == CODEC_FORMAT:
+        return codec_model_of(meta, a, model_id, path)
+    check_arrays(a, ARRAYS, str(path))
     _check(meta.get("format") == FORMAT, path, f"meta 'format' is {meta.get('format')!r}")
     version = meta.get("content_version")
     _check(version == CONTENT_VERSION, path,
@@ -162,6 +183,41 @@ def load_model(path: str | os.PathLike) -> Model:
         training_frames=refs,
         segments=segments,
     )
+
+
+def _check_codec(cond: bool, path, what: str) -> None:
+    if not cond:
+        raise ModelFileError(f"{path}: not a consistent facecast codec model: {what}")
+
+
+def codec_model_of(meta: dict, a: dict, model_id: str, path) -> Model:
+    """A codec model's arrays as a ``Model`` (facecast.model.compact describes its form)."""
+    _check = _check_codec
+    check_arrays(a, CODEC_ARRAYS, str(path))
+    _check(meta.get("content_version") == CODEC_CONTENT_VERSION, path, "unknown content version")
+    w_s = meta.get("shape_weight")
+    _check(isinstance(w_s, float) and w_s > 0 and np.isfinite(w_s), path, "meta 'shape_weight'")
+    p, ts, n = check_shape_and_reference(a, path, _check)
+    basis = a["appearance_basis"]
+    t = basis.shape[1]
+    _check(a["shape_combined"].shape == (ts, t), path, "shape_combined must be (t_s, t)")
+    _check(basis.shape == (3 * n, t) and t >= 1 and a["appearance_mean"].shape == (3 * n,), path,
+           "appearance_basis must be (3N, t) and appearance_mean (3N,)")
+    _check(a["combined_variances"].shape == (t,), path, "combined_variances must be (t,)")
+    check_finite(a, path, _check)
+    poses, frames = check_training(a, meta, path, _check)
+    ref = reference_of(a, path)
+    # Equation (2) unchanged: appearance "modes" P_a Q_a, combined modes [Q_s; I].
+    combined = np.concatenate([a["shape_combined"], np.eye(t)], axis=0)
+    return Model(
+        mean_shape=np.array(a["mean_shape"]), shape_modes=np.array(a["shape_modes"]),
+        shape_variances=np.array(a["shape_variances"]), reference=ref,
+        appearance_mean=np.array(a["appearance_mean"]),
+        appearance_modes=basis.astype(np.float32),
+        appearance_variances=np.array(a["combined_variances"]), shape_weight=w_s,
+        combined_modes=combined, combined_variances=np.array(a["combined_variances"]),
+        meta=meta, model_id=model_id,
+        training_poses=poses, training_frames=frames)
 
 
 def _check_points(meta: dict, p: int, path) -> None:

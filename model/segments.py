@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from facecast.model.combined import Model, _texture_fill, check_c, check_landmarks, project, render
+from facecast.model.combined import Model, texture_fill, check_c, check_landmarks, project, render
 from facecast.model.pca import pca
 from facecast.model.warp import (ReferenceFrame, make_reference_frame, rasterise, sample_frame,
                                  triangle_affines, triangulate)
@@ -50,12 +50,6 @@ MIN_OPEN_FRAMES = 10
 # relative to a c unit (c's texture is smoothed by its warp to about 0.65-0.74 of its
 # energy, ratecontrol.sensitivities; a segment's residual modes live inside the patch).
 C_SMOOTHING = 0.62
-# The real codec (codec/encoder.py: dead-zone rounding, RDO, intra at each opening)
-# keeps less of a segment residual than water-filling predicts; on validation clips
-# (a 20-clip model, clips 21-24, 2 kbit/s) doubling the segment weights' distortion
-# weight gave the best face PSNR (+0.10 dB against +0.08 at 1x and +0.04 at 4x;
-# benchmarks/segments_notes.md). Used only by Model.segment_mse_weights.
-CODEC_WEIGHT_FACTOR = 2.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -441,7 +435,7 @@ class SegmentRenderer:
         self.ref_points = ref.points
         self.mesh = seg.mesh
         h, w = ref.size
-        mask_dst, ring_dst, ring_src = _texture_fill(ref)
+        mask_dst, ring_dst, ring_src = texture_fill(ref)
         self.pix_rows = (4 * mask_dst[:, None] + np.arange(3)).ravel()
         self.ring_rows = (4 * ring_dst[:, None] + np.arange(3)).ravel()
         self.ring_src_rows = (4 * mask_dst[ring_src][:, None] + np.arange(3)).ravel()

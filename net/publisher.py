@@ -75,10 +75,11 @@ def encoded_source(model, path, kbps: float, intra_seconds: float = 0.5,
     stream file is the same and can be done ahead).
     """
     from facecast.codec.encoder import encode_all
-    from facecast.codec.ratecontrol import Sequence, plan_stream, plan_two_pass
-    from facecast.cli.codec import _input_params
+    from facecast.codec.ratecontrol import plan_stream, plan_two_pass
+    from facecast.params import Sequence
+    from facecast.model.clips import input_params
 
-    pose, c, rate, pts, periods, name, _frames = _input_params(model, Path(path), clip)
+    pose, c, rate, pts, periods, name, _frames = input_params(model, Path(path), clip)
     from facecast.model.segments import owns_pixels
 
     if owns_pixels(model):
@@ -136,7 +137,7 @@ def tracked_video_source(model, model_path, path, kbps: float, intra_seconds: fl
     except ImportError as exc:
         raise NetError(f"{path}: serving a video needs the tracker (facecast.track, issue 3): {exc}; "
                        "track it to a parameter file with facecast track and serve that") from None
-    from facecast.codec.bitstream import FrameParams
+    from facecast.params import FrameParams
     from facecast.corpus.reader import iter_video
 
     appearance, _ = fitting_appearance(model, model_path, None)

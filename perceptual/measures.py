@@ -5,7 +5,7 @@ Three measures, each pooled over every frame of a clip and reported as a
 the matching degradation level for all of them:
 
 * ``psnr``: mean squared error of 8-bit RGB over the face mask (the hull of the 68
-  landmarks shrunk by 3 px, ``facecast.evaluation.reconstruct.region_masks``); reported as PSNR.
+  landmarks shrunk by 3 px, ``facecast.model.regions.region_masks``); reported as PSNR.
 * ``ssim``: 1 - SSIM (Wang, Bovik, Sheikh and Simoncelli 2004: Gaussian window
   sigma 1.5, K1 0.01, K2 0.03, on luma), its map averaged over the face mask.
 * ``mouth_psnr``: a weighted MSE in which the mouth region (hull of points 48-59,
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from facecast.evaluation.reconstruct import psnr_from_mse
+from facecast.model.regions import psnr_from_mse
 
 MEASURES = ("psnr", "ssim", "mouth_psnr")
 LABELS = {"psnr": "PSNR (face)", "ssim": "SSIM (face)", "mouth_psnr": "mouth-weighted PSNR"}

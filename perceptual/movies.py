@@ -27,7 +27,7 @@ import numpy as np
 from facecast.model.combined import Model, project
 from facecast.corpus.reader import Clip, Corpus, iter_video, read_landmarks
 from facecast.errors import FacecastError
-from facecast.evaluation.reconstruct import hull_mask, region_masks
+from facecast.model.regions import hull_mask, region_masks
 from facecast.perceptual.measures import Masks
 
 GREY = 128
@@ -177,7 +177,8 @@ def codec_params(model: Model, pose: np.ndarray, c: np.ndarray, kbps: float,
     """(pose, c, kbit/s achieved) after the codec at ``kbps``; dropped frames hold the last."""
     from facecast.codec.bitstream import Decoder, split_stream, stream_bytes
     from facecast.codec.encoder import encode_all
-    from facecast.codec.ratecontrol import Sequence, plan_two_pass
+    from facecast.codec.ratecontrol import plan_two_pass
+    from facecast.params import Sequence
 
     n = len(pose)
     seq = Sequence(pose, c, np.arange(n), n)

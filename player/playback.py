@@ -93,11 +93,11 @@ class Player:
     # ------------------------------------------------------------ the model
 
     def _model_for(self, header, info: dict):
-        from facecast.model.compact import load_any_model
+        from facecast.model.modelio import load_model
         model_id = header.model_id
         if self.model_path is not None:
             if self._held is None:
-                self._held = load_any_model(self.model_path)
+                self._held = load_model(self.model_path)
                 self._warm(self._held)
             if self._held.model_id != model_id:
                 raise ForeignModelError(
@@ -120,8 +120,8 @@ class Player:
             self.log(f"fetching model {model_id} from {endpoint} into {self.cache.folder}")
             path = fetch_model(self.ctx, endpoint, model_id, self.cache, self.curve)
             self.fetched_model = model_id
-        model = load_any_model(path)
-        if model.model_id != model_id:        # load_any_model checks the hash; this the name
+        model = load_model(path)
+        if model.model_id != model_id:        # load_model checks the hash; this the name
             raise ForeignModelError(f"{path}: is model {model.model_id}, not {model_id}")
         self._warm(model)
         self._models[model_id] = model
@@ -292,8 +292,8 @@ class Player:
         if self.model_path is not None and self._held is None:
             # The model the receiver holds is ready before it subscribes: joining costs
             # only the wait for the next HEADER and intra packet.
-            from facecast.model.compact import load_any_model
-            self._held = load_any_model(self.model_path)
+            from facecast.model.modelio import load_model
+            self._held = load_model(self.model_path)
             self._warm(self._held)
         sub = self._subscribe()
         last_message = time.monotonic()

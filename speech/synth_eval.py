@@ -52,7 +52,7 @@ from facecast.model.combined import Model
 from facecast.model.pointsets import full_scheme, model_points
 from facecast.corpus.reader import Corpus, iter_video, read_landmarks
 from facecast.errors import CorpusError
-from facecast.evaluation.reconstruct import ErrorPool
+from facecast.model.regions import ErrorPool
 from facecast.progress import track
 from facecast.speech.inventory import EDGE, Inventory, check_model, resting_face
 from facecast.speech.measures import dtw_cost, lip_opening, mouth_nme, mouth_width, pearson

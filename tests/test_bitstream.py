@@ -12,8 +12,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from facecast.codec.bitstream import (MAX_PACKET_BYTES, Decoder, FrameParams, StreamHeader,
-                                      parse_header, split_stream, stream_bytes)
+from facecast.codec.bitstream import (MAX_PACKET_BYTES, Decoder, StreamHeader, parse_header, split_stream, stream_bytes)
+from facecast.params import FrameParams
 from facecast.codec.encoder import Encoder, EncoderSettings, encode_all
 from facecast.codec.quantise import STEP_TABLE
 from facecast.errors import BitstreamError, FacecastError
@@ -393,13 +393,13 @@ def test_eval_codec_command(trained_model, synthetic_root, capsys):
 
 
 def test_the_codec_model_is_small_and_renders_the_same(trained_model, tmp_path):
-    from facecast.model.compact import load_any_model, save_compact
-    from facecast.model.combined import render
+    from facecast.model.compact import save_compact
     from facecast.model.modelio import load_model
+    from facecast.model.combined import render
     full = load_model(trained_model)
     path = tmp_path / "codec.fcm"
     model_id = save_compact(full, path)
-    compact = load_any_model(path)
+    compact = load_model(path)
     assert compact.model_id == model_id != full.model_id
     assert compact.meta["source_model_id"] == full.model_id
     assert path.stat().st_size < 0.5 * trained_model.stat().st_size
@@ -412,10 +412,10 @@ def test_the_codec_model_is_small_and_renders_the_same(trained_model, tmp_path):
 
 
 def test_compact_command_writes_a_codec_model_that_encodes(trained_model, tmp_path, capsys):
-    from facecast.model.compact import load_any_model
+    from facecast.model.modelio import load_model
     out = tmp_path / "codec.fcm"
     code, _, err = run(["compact", trained_model, "-o", out, "--components", 3], capsys)
     assert code == 0, err
-    assert "codec model" in err and load_any_model(out).t_combined == 3
+    assert "codec model" in err and load_model(out).t_combined == 3
     code, _, err = run(["compact", tmp_path / "missing.fcm", "-o", tmp_path / "x.fcm"], capsys)
     assert code == 2 and "missing.fcm" in err and not (tmp_path / "x.fcm").exists()

@@ -14,8 +14,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from facecast.codec.bitstream import (MAX_SEGMENTS, Decoder, FrameParams, SegmentCoding,
-                                      StreamHeader, split_stream, stream_bytes)
+from facecast.codec.bitstream import (MAX_SEGMENTS, Decoder, SegmentCoding, StreamHeader, split_stream, stream_bytes)
+from facecast.params import FrameParams
 from facecast.codec.encoder import EncoderSettings, encode_all
 from facecast.codec.quantise import STEP_TABLE
 from facecast.errors import BitstreamError

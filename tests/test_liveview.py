@@ -55,11 +55,11 @@ def _decode_png(data: bytes) -> np.ndarray:
 def test_live_view_shows_a_moving_face_in_chromium(model, tmp_path):
     executable = _browser_or_skip()
     from playwright.sync_api import sync_playwright
-    from facecast.model.compact import load_any_model
+    from facecast.model.modelio import load_model
 
     model_path = tmp_path / "talker.fcm"
     save_model(model, model_path)
-    loaded = load_any_model(model_path)
+    loaded = load_model(model_path)
     pose, c = moving_params(loaded, 100, seed=4)
     header, packets = encode(loaded, pose, c, kbps=6.0, intra_seconds=0.2)
     pub = Publisher(model_path, "tcp://127.0.0.1:*")

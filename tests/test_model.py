@@ -16,9 +16,10 @@ from facecast.model.procrustes import apply_pose
 from facecast.model.warp import sample_frame, signed_areas
 from facecast.corpus.reader import Corpus, iter_labelled_frames, open_corpus
 from facecast.errors import ModelError, ModelFileError
-from facecast.evaluation.reconstruct import LEFT_EYE, MOUTH, RIGHT_EYE, hull_mask, psnr_from_mse, reconstruct
+from facecast.model.regions import LEFT_EYE, MOUTH, RIGHT_EYE, hull_mask, psnr_from_mse
 
 # GRID s1, read in place beside the checkout (never copied into it).
+from facecast.evaluation.reconstruct import reconstruct
 GRID_ROOT = Path(__file__).resolve().parents[1].parent / "shared/data/grid-s1"
 
 TRAIN_FRAMES = [("syn000", 0), ("syn000", 13), ("syn001", 7), ("syn002", 29)]

@@ -49,8 +49,8 @@ def model_file(model, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def loaded(model_file):
-    from facecast.model.compact import load_any_model
-    return load_any_model(model_file)
+    from facecast.model.modelio import load_model
+    return load_model(model_file)
 
 
 @pytest.fixture(scope="module")

@@ -29,8 +29,8 @@ def model_file_bytes(model, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def loaded(model_file_bytes):
-    from facecast.model.compact import load_any_model
-    return load_any_model(model_file_bytes[2])
+    from facecast.model.modelio import load_model
+    return load_model(model_file_bytes[2])
 
 
 @pytest.fixture(scope="module")

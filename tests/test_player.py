@@ -99,11 +99,11 @@ def test_a_new_session_reanchors_without_a_jump_in_output_frames():
 
 @pytest.fixture(scope="module")
 def served(model, tmp_path_factory):
-    from facecast.model.compact import load_any_model
+    from facecast.model.modelio import load_model
     folder = tmp_path_factory.mktemp("player-cli")
     model_path = folder / "talker.fcm"
     save_model(model, model_path)
-    loaded = load_any_model(model_path)
+    loaded = load_model(model_path)
     pose, c = moving_params(loaded, 50, seed=3)
     header, packets = encode(loaded, pose, c, kbps=4.0, intra_seconds=0.2)
     stream_path = folder / "talker.fcs"

@@ -14,9 +14,8 @@ from facecast.codec.encoder import EncoderSettings, encode_all, stream_file_byte
 from facecast.model.combined import project
 from facecast.model.modelio import load_model, save_model
 from facecast.codec.quantise import STEP_TABLE
-from facecast.codec.ratecontrol import (Sequence, allocate, distortion_weights, measure_sample,
-                                        plan_stream, plan_two_pass, quantised_gaussian_bits,
-                                        rd_bound, sensitivities, water_level, window_bytes)
+from facecast.codec.ratecontrol import (allocate, distortion_weights, measure_sample, plan_stream, plan_two_pass, quantised_gaussian_bits, rd_bound, sensitivities, water_level, window_bytes)
+from facecast.params import Sequence
 from facecast.corpus.reader import iter_labelled_frames
 
 

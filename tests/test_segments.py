@@ -16,11 +16,12 @@ from facecast.model.segments import (in_use, is_open, openness, relative_sensiti
                                      resolve_specs, segment_variances, segment_weights)
 from facecast.corpus.reader import iter_labelled_frames
 from facecast.errors import ModelError, ModelFileError, PluginError
-from facecast.evaluation.reconstruct import hull_mask
+from facecast.model.regions import hull_mask
 from facecast.plugins.registry import Registry
 from facecast.plugins.segments import (SegmentModel, SegmentSpec, landmark_rows, scaled_ring,
                                        segment_models)
-from facecast.evaluation.segments import Sharpness, _gradient, standin_plan, standin_quantise
+from facecast.evaluation.segments import standin_plan, standin_quantise
+from facecast.evaluation.sharpness import Sharpness, gradient_magnitude
 from facecast.corpus.synthetic import talker_shape
 from cli_helpers import run_cli
 
@@ -188,9 +189,10 @@ def test_closed_mouth_is_the_complement_of_the_mouth_and_importance_scales_its_r
         assert flags[0] != flags[1]
     # the rate weight is proportional to the importance (the plugin's mouth_importance)
     from dataclasses import replace
+    from facecast.codec.ratecontrol import segment_distortion_weights
     louder = replace(mam, segments=(replace(mouth, importance=3 * mouth.importance),) + mam.segments[1:])
-    assert louder.segment_mse_weights[0] == pytest.approx(3 * mam.segment_mse_weights[0])
-    assert louder.segment_mse_weights[1:] == pytest.approx(mam.segment_mse_weights[1:])
+    assert segment_distortion_weights(louder)[0] == pytest.approx(3 * segment_distortion_weights(mam)[0])
+    assert segment_distortion_weights(louder)[1:] == pytest.approx(segment_distortion_weights(mam)[1:])
     with pytest.raises(PluginError, match="mouth_importance"):
         resolve_specs("mam", {"mouth_importance": 0.0}, 68)
 
@@ -371,10 +373,10 @@ def test_sharpness_ratio_is_one_for_the_original_and_below_for_a_blur(held_frame
 
     _, _, image, _ = held_frames[0]
     s = Sharpness(rebuilt={"same": 0.0, "blur": 0.0})
-    g = _gradient(image)
+    g = gradient_magnitude(image)
     s.original = {"same": float(g.sum()), "blur": float(g.sum())}
-    s.rebuilt["same"] = float(_gradient(image.copy()).sum())
-    s.rebuilt["blur"] = float(_gradient(cv2.GaussianBlur(image, (7, 7), 2.0)).sum())
+    s.rebuilt["same"] = float(gradient_magnitude(image.copy()).sum())
+    s.rebuilt["blur"] = float(gradient_magnitude(cv2.GaussianBlur(image, (7, 7), 2.0)).sum())
     assert s.ratio("same") == pytest.approx(1.0)
     assert s.ratio("blur") < 0.8
 
@@ -428,7 +430,7 @@ def test_eval_reconstruct_and_eval_codec_rebuild_a_mam_with_its_segments(mam, ma
     measure that forgot the segments would lose the mouth."""
     import json
 
-    from facecast.evaluation.reconstruct import ErrorPool
+    from facecast.model.regions import ErrorPool
 
     code, out, err = _run(["eval", "reconstruct", mam_file, synthetic_root, "--held-out", "--json", "-q"],
                           capsys)

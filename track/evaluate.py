@@ -5,7 +5,7 @@ the 68 points divided by the outer-eye-corner distance, points 36 and 45), its
 95th percentile, lost frames (nme above 0.05), and the face-region PSNR of
 ``render(tracked pose, tracked c)`` against the frame beside the same with the
 corpus landmarks projected instead (``psnr_landmarks_db``; regions as in
-``facecast.evaluation.reconstruct``). fps counts tracking work only (fit, projection,
+``facecast.model.regions``). fps counts tracking work only (fit, projection,
 detection when needed) on one thread, decoding excluded; ``cpu_fps`` the same per
 second of the process's CPU time.
 """
@@ -18,7 +18,8 @@ import numpy as np
 from facecast.model.combined import Model, project, render
 from facecast.corpus.reader import Corpus, iter_video, read_landmarks
 from facecast.errors import CorpusError
-from facecast.evaluation.reconstruct import ErrorPool, held_out_corpus
+from facecast.model.regions import ErrorPool
+from facecast.corpus.reader import held_out_corpus
 from facecast.progress import Progress
 from facecast.track.aam import FittingModel
 from facecast.track.tracker import DEFAULT_THRESHOLD, Tracker

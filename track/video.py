@@ -13,9 +13,10 @@ import av
 import numpy as np
 
 from facecast.model.combined import Model
-from facecast.corpus.reader import iter_video
+from facecast.corpus.reader import Corpus, iter_video, read_landmarks
+from facecast.model.clips import ClipParams
 from facecast.errors import CorpusError
-from facecast.params import write_params
+from facecast.params import Sequence, write_params
 from facecast.progress import Progress
 from facecast.track.aam import FittingModel
 from facecast.track.tracker import DEFAULT_THRESHOLD, Tracker, TrackedFrame
@@ -72,3 +73,20 @@ def track_video(model: Model, fitting: FittingModel, video, output,
     return {"output": str(output), "frames": len(results), "lost_frames": int(sum(r.lost for r in results)),
             "quality_median": round(float(np.median(q)), 4),
             "fps": round(len(results) / seconds, 1) if seconds else 0.0}
+
+
+def tracked_clip_params(model: Model, corpus: Corpus, fitting, keep_images: bool = True):
+    """Like ``clip_params``, but pose and c come from tracking each clip's video from
+    scratch (issue 3's tracker); the corpus landmarks only choose the frames scored and
+    their face region. Every frame is tracked, so each starts from the one before."""
+    for clip in corpus.clips:
+        video = list(iter_video(clip))
+        truth = read_landmarks(clip)
+        tracked = track_frames(model, fitting, video)
+        rows = [i for i in range(min(len(tracked), len(truth))) if np.all(np.isfinite(truth[i]))]
+        if not rows:
+            continue
+        seq = Sequence(np.array([tracked[i].pose for i in rows]), np.array([tracked[i].c for i in rows]),
+                       np.array(rows), len(truth))
+        yield ClipParams(clip, [video[i] for i in rows] if keep_images else [],
+                         [truth[i] for i in rows], seq)

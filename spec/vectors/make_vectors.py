@@ -26,13 +26,14 @@ import numpy as np
 from facecast.codec import entropy
 import dataclasses
 
-from facecast.codec.bitstream import (Decoder, FrameParams, SegmentCoding, StreamHeader,
-                                      split_stream, stream_bytes)
+from facecast.codec.bitstream import Decoder, SegmentCoding, StreamHeader, split_stream, stream_bytes
+from facecast.params import FrameParams
 from facecast.model.build import build_model
 from facecast.codec.encoder import encode_all, frames_of
 from facecast.model.combined import project
 from facecast.model.modelio import load_model, save_model
-from facecast.codec.ratecontrol import plan_stream, Sequence
+from facecast.codec.ratecontrol import plan_stream
+from facecast.params import Sequence
 from facecast.corpus.reader import iter_labelled_frames, open_corpus
 from facecast.errors import BitstreamError
 from facecast.corpus.synthetic import write_synthetic_corpus

@@ -1,0 +1,62 @@
+"""The parameters of an input: a corpus clip projected with its landmarks, or a parameter file.
+
+Projection (``facecast.model.combined.project``) gives each labelled frame its pose
+and c; the encoder, the publisher and the evaluations take clips this way when
+they are not tracked (tracking: ``facecast.track.video.tracked_clip_params``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+from facecast.corpus.reader import Clip, Corpus, iter_labelled_frames, open_corpus, read_landmarks
+from facecast.model.combined import Model, project
+from facecast.params import ParamFileError, Sequence, read_params
+
+
+@dataclass(frozen=True, eq=False)
+class ClipParams:
+    """One clip's frames (kept for rendering), landmarks and parameters."""
+
+    clip: Clip
+    images: list[np.ndarray]
+    landmarks: list[np.ndarray]
+    sequence: Sequence          # pts = frame index; frames without landmarks are gaps
+
+
+def clip_params(model: Model, corpus: Corpus, keep_images: bool = True):
+    """Yield a ClipParams per clip of ``corpus``, one clip in memory at a time."""
+    for clip in corpus.clips:
+        images, lms, poses, cs, pts = [], [], [], [], []
+        for _name, index, image, landmarks in iter_labelled_frames(Corpus(corpus.root, (clip,)),
+                                                                    progress=False):
+            pose, c = project(model, image, landmarks)
+            poses.append(pose)
+            cs.append(c)
+            pts.append(index)
+            lms.append(landmarks)
+            if keep_images:
+                images.append(image)
+        if poses:
+            yield ClipParams(clip, images, lms, Sequence(np.array(poses), np.array(cs), np.array(pts),
+                                                         len(read_landmarks(clip))))
+
+
+def input_params(model, path: Path, clip_name: str | None):
+    """(pose, c, fps, pts, duration in frames, name, clip params or None) from a parameter
+    file or a corpus folder's clip (whose frames a multi-segment model needs)."""
+    if path.is_dir():
+        corpus = open_corpus(path)
+        clip = corpus.clip(clip_name) if clip_name else corpus.clips[0]
+        items = list(clip_params(model, Corpus(corpus.root, (clip,)),
+                                 keep_images=bool(getattr(model, "segments", ()))))
+        if not items:
+            raise ParamFileError(f"{clip.landmarks}: no frame with landmarks to encode")
+        seq = items[0].sequence
+        return seq.pose, seq.c, Fraction(25), seq.pts, seq.n_periods, clip.name, items[0]
+    pose, c, rate, pts = read_params(path)
+    return pose, c, rate, pts, int(pts[-1]) + 1, path.stem, None
