@@ -6,8 +6,15 @@ import argparse
 import os
 import sys
 
+from facecast.cli import net, perceptual, speech, track
 from facecast.cli.args import emit, fraction, key_value, number_in, positive_int
+from facecast.cli.codec import add_commands, add_eval_codec
+from facecast.cli.segments import add_eval as add_eval_segments
 from facecast.errors import FacecastError
+
+# Each area adds its own commands from its own module (tracking, network, speech,
+# perceptual test), so that the CLI is not one long file.
+AREAS = (track, net, speech, perceptual)
 
 
 def cmd_build(args) -> int:
@@ -99,10 +106,8 @@ def cmd_synthetic(args) -> int:
     return 0
 
 
-def make_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="facecast", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def _add_build(sub) -> None:
+    """``facecast build``."""
     p = sub.add_parser("build", help="build a combined model from a corpus")
     p.add_argument("corpus", help="corpus folder with video/, landmarks/ (and align/)")
     p.add_argument("-o", "--output", required=True, help="model file to write")
@@ -134,11 +139,17 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_build)
 
+
+def _add_info(sub) -> None:
+    """``facecast info``."""
     p = sub.add_parser("info", help="describe a model file")
     p.add_argument("model")
     p.add_argument("--json", action="store_true", help="one JSON object")
     p.set_defaults(func=cmd_info)
 
+
+def _add_eval(sub) -> None:
+    """``facecast eval`` and its measures, each area adding its own."""
     p = sub.add_parser("eval", help="measure a model")
     esub = p.add_subparsers(dest="what", required=True)
     e = esub.add_parser("reconstruct", help="project and re-render every frame; PSNR by region")
@@ -149,17 +160,14 @@ def make_parser() -> argparse.ArgumentParser:
     e.add_argument("--clips", type=positive_int, default=None, help="use only the first N clips")
     e.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     e.set_defaults(func=cmd_eval_reconstruct)
-    from facecast.cli.codec import add_commands, add_eval_codec  # the codec's commands (issue 4)
     add_eval_codec(esub)
-    from facecast.cli.segments import add_eval as add_eval_segments   # issue 6
     add_eval_segments(esub)
-    # Each area adds its own commands from its own module (tracking, network, speech,
-    # perceptual test), so that the CLI is not one long file.
-    from facecast.cli import net, perceptual, speech, track
-    areas = (track, net, speech, perceptual)
-    for area in areas:
+    for area in AREAS:
         area.add_eval(esub)
 
+
+def _add_demo(sub) -> None:
+    """``facecast demo``: the main job."""
     p = sub.add_parser("demo", help="the main job: build, rebuild a held-out clip, write an mp4")
     p.add_argument("--corpus", default=None,
                    help="corpus folder (default ../shared/data/grid-s1, else a synthetic talker)")
@@ -170,6 +178,9 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_demo)
 
+
+def _add_figures(sub) -> None:
+    """``facecast figure1`` and ``figure4``: the design paper's figures."""
     p = sub.add_parser("figure1", help="the design paper's Figure 1: parameters against training images")
     p.add_argument("corpus")
     p.add_argument("-o", "--output", required=True, help="folder for figure1.csv and figure1.png")
@@ -179,6 +190,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_figure1)
+
 
     p = sub.add_parser("figure4", help="the design paper's Figure 4: original, whole-face model and "
                                        "multi-segment model, segments outlined")
@@ -195,14 +207,24 @@ def make_parser() -> argparse.ArgumentParser:
                         "the segments own pixels, as the built-in mam's mouth does")
     p.set_defaults(func=cmd_figure4)
 
+
+def _add_synthetic(sub) -> None:
+    """``facecast synthetic``."""
     p = sub.add_parser("synthetic", help="write the synthetic talker corpus")
     p.add_argument("output")
     p.add_argument("--clips", type=positive_int, default=6)
     p.add_argument("--frames", type=positive_int, default=50)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_synthetic)
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="facecast", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in (_add_build, _add_info, _add_eval, _add_demo, _add_figures, _add_synthetic):
+        add(sub)
     add_commands(sub)
-    for area in areas:
+    for area in AREAS:
         area.add_commands(sub)
     return parser
 

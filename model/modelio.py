@@ -231,6 +231,71 @@ def _check_points(meta: dict, p: int, path) -> None:
     _check(ok, path, f"meta 'points' must list {p} distinct landmark indices, one per model point")
 
 
+def _segment_entry(e: dict, path, where: str) -> dict:
+    """The scalar fields of one 'segment_list' entry, typed; the error names the segment."""
+    try:
+        outline = tuple(int(v) for v in e["outline"])
+        gap_pairs = tuple((int(x), int(y)) for x, y in e["gap_pairs"])
+        wa, wb = (int(v) for v in e["width_pair"])
+        threshold, feather = float(e["threshold"]), float(e["feather"])
+        predict = e["predict"]
+        if not isinstance(predict, bool):
+            raise TypeError
+        magnification, n_open = float(e["magnification"]), int(e["n_open"])
+        # Optional (absent in files written before them): the rule's direction and
+        # the segment's rate-control importance.
+        closed = e.get("closed", False)
+        if not isinstance(closed, bool):
+            raise TypeError
+        importance = float(e.get("importance", 1.0))
+        owns = e.get("owns", False)
+        if not isinstance(owns, bool):
+            raise TypeError
+    except (KeyError, TypeError, ValueError):
+        raise ModelFileError(f"{path}: not a consistent facecast model: {where}: entry needs "
+                             "outline, gap_pairs, width_pair, threshold, feather, predict (bool), "
+                             "magnification and n_open; closed (bool), importance and owns (bool) are optional") from None
+    return dict(outline=outline, gap_pairs=gap_pairs, width_pair=(wa, wb), threshold=threshold,
+                feather=feather, predict=predict, magnification=magnification, n_open=n_open,
+                closed=closed, importance=importance, owns=owns)
+
+
+def _check_segment_arrays(a: dict, key: str, f: dict, p: int, path, where: str) -> None:
+    """The arrays of one segment agree with each other, with its entry and with the model."""
+    outline, gap_pairs, (wa, wb) = f["outline"], f["gap_pairs"], f["width_pair"]
+    threshold, feather, magnification = f["threshold"], f["feather"], f["magnification"]
+    importance = f["importance"]
+    mesh, pts, tri = a[key + "mesh"], a[key + "points"], a[key + "triangles"]
+    pixels, owner, alpha = a[key + "pixels"], a[key + "pixel_triangles"], a[key + "alpha"]
+    mean, modes, var = a[key + "mean"], a[key + "modes"], a[key + "variances"]
+    m = len(mesh)
+    _check(mesh.shape == (m, p) and m >= 3 and pts.shape == (m, 2), path,
+           f"{where}: mesh must be (m, {p}) and points (m, 2)")
+    _check(bool(np.all(np.abs(mesh.sum(axis=1) - 1.0) < 1e-6)), path,
+           f"{where}: mesh rows must each sum to 1")
+    _check(all(0 <= v < m for v in outline) and len(outline) >= 3, path,
+           f"{where}: outline names a mesh point that does not exist")
+    _check(all(0 <= v < p for pair in gap_pairs + ((wa, wb),) for v in pair) and gap_pairs,
+           path, f"{where}: gap_pairs / width_pair name a landmark that does not exist")
+    _check(tri.ndim == 2 and tri.shape[1] == 3 and len(tri) > 0
+           and bool(np.all((tri >= 0) & (tri < m))), path, f"{where}: triangles out of range")
+    n = len(pixels)
+    _check(pixels.shape == (n, 2) and n > 0 and bool(np.all(pixels >= 0)), path,
+           f"{where}: pixels must be (N, 2), >= 0")
+    _check(owner.shape == (n,) and bool(np.all((owner >= 0) & (owner < len(tri)))), path,
+           f"{where}: pixel_triangles must give each pixel a triangle")
+    _check(alpha.shape == (n,) and bool(np.all((alpha >= 0) & (alpha <= 1))), path,
+           f"{where}: alpha must be (N,) in [0, 1]")
+    _check(mean.shape == (3 * n,) and modes.ndim == 2 and modes.shape[0] == 3 * n
+           and var.shape == (modes.shape[1],), path,
+           f"{where}: mean (3N,), modes (3N, k) and variances (k,) disagree")
+    _check(feather > 0 and magnification > 0 and np.isfinite(threshold), path,
+           f"{where}: feather and magnification must be > 0, threshold finite")
+    _check(0.01 <= importance <= 100.0, path, f"{where}: importance must be 0.01-100")
+    _check(bool(np.all(pixels.max(axis=0) < np.ceil(pts.max(axis=0)) + 2)), path,
+           f"{where}: pixels lie outside the segment's mesh")
+
+
 def _load_segments(meta: dict, a: dict, p: int, path) -> tuple:
     """The segment models of a model file (spec/model.md, "Segments"), checked."""
     from facecast.model.segments import SEGMENT_ARRAYS, Segment
@@ -256,66 +321,17 @@ def _load_segments(meta: dict, a: dict, p: int, path) -> tuple:
         _check(isinstance(e, dict) and isinstance(e.get("name"), str) and e["name"], path,
                f"{where}: entry needs a 'name'")
         where = f"segment {e['name']!r}"
-        try:
-            outline = tuple(int(v) for v in e["outline"])
-            gap_pairs = tuple((int(x), int(y)) for x, y in e["gap_pairs"])
-            wa, wb = (int(v) for v in e["width_pair"])
-            threshold, feather = float(e["threshold"]), float(e["feather"])
-            predict = e["predict"]
-            if not isinstance(predict, bool):
-                raise TypeError
-            magnification, n_open = float(e["magnification"]), int(e["n_open"])
-            # Optional (absent in files written before them): the rule's direction and
-            # the segment's rate-control importance.
-            closed = e.get("closed", False)
-            if not isinstance(closed, bool):
-                raise TypeError
-            importance = float(e.get("importance", 1.0))
-            owns = e.get("owns", False)
-            if not isinstance(owns, bool):
-                raise TypeError
-        except (KeyError, TypeError, ValueError):
-            raise ModelFileError(f"{path}: not a consistent facecast model: {where}: entry needs "
-                                 "outline, gap_pairs, width_pair, threshold, feather, predict (bool), "
-                                 "magnification and n_open; closed (bool), importance and owns (bool) are optional") from None
-        mesh, pts, tri = a[key + "mesh"], a[key + "points"], a[key + "triangles"]
-        pixels, owner, alpha = a[key + "pixels"], a[key + "pixel_triangles"], a[key + "alpha"]
-        mean, modes, var = a[key + "mean"], a[key + "modes"], a[key + "variances"]
-        m = len(mesh)
-        _check(mesh.shape == (m, p) and m >= 3 and pts.shape == (m, 2), path,
-               f"{where}: mesh must be (m, {p}) and points (m, 2)")
-        _check(bool(np.all(np.abs(mesh.sum(axis=1) - 1.0) < 1e-6)), path,
-               f"{where}: mesh rows must each sum to 1")
-        _check(all(0 <= v < m for v in outline) and len(outline) >= 3, path,
-               f"{where}: outline names a mesh point that does not exist")
-        _check(all(0 <= v < p for pair in gap_pairs + ((wa, wb),) for v in pair) and gap_pairs,
-               path, f"{where}: gap_pairs / width_pair name a landmark that does not exist")
-        _check(tri.ndim == 2 and tri.shape[1] == 3 and len(tri) > 0
-               and bool(np.all((tri >= 0) & (tri < m))), path, f"{where}: triangles out of range")
-        n = len(pixels)
-        _check(pixels.shape == (n, 2) and n > 0 and bool(np.all(pixels >= 0)), path,
-               f"{where}: pixels must be (N, 2), >= 0")
-        _check(owner.shape == (n,) and bool(np.all((owner >= 0) & (owner < len(tri)))), path,
-               f"{where}: pixel_triangles must give each pixel a triangle")
-        _check(alpha.shape == (n,) and bool(np.all((alpha >= 0) & (alpha <= 1))), path,
-               f"{where}: alpha must be (N,) in [0, 1]")
-        _check(mean.shape == (3 * n,) and modes.ndim == 2 and modes.shape[0] == 3 * n
-               and var.shape == (modes.shape[1],), path,
-               f"{where}: mean (3N,), modes (3N, k) and variances (k,) disagree")
-        _check(feather > 0 and magnification > 0 and np.isfinite(threshold), path,
-               f"{where}: feather and magnification must be > 0, threshold finite")
-        _check(0.01 <= importance <= 100.0, path, f"{where}: importance must be 0.01-100")
-        _check(bool(np.all(pixels.max(axis=0) < np.ceil(pts.max(axis=0)) + 2)), path,
-               f"{where}: pixels lie outside the segment's mesh")
+        fields = _segment_entry(e, path, where)
+        _check_segment_arrays(a, key, fields, p, path, where)
+        pts, tri = a[key + "points"], a[key + "triangles"]
+        pixels, owner = a[key + "pixels"], a[key + "pixel_triangles"]
         try:
             ref = make_reference_frame(pts, tri, pixels, owner)
         except ValueError as exc:
             raise ModelFileError(f"{path}: {where}: reference frame: {exc}") from None
-        out.append(Segment(name=e["name"], mesh=np.array(mesh), outline=outline, gap_pairs=gap_pairs,
-                           width_pair=(wa, wb), threshold=threshold, feather=feather, predict=predict,
-                           magnification=magnification, n_open=n_open, reference=ref,
-                           alpha=alpha, mean=mean, modes=modes, variances=np.array(var),
-                           closed=closed, importance=importance, owns=owns))
+        out.append(Segment(name=e["name"], mesh=np.array(a[key + "mesh"]), reference=ref,
+                           alpha=a[key + "alpha"], mean=a[key + "mean"], modes=a[key + "modes"],
+                           variances=np.array(a[key + "variances"]), **fields))
     return tuple(out)
 
 
