@@ -1,4 +1,4 @@
-"""Late join and end-to-end latency on loopback, with the real commands (issue 5, point 6).
+"""Late join and end-to-end latency on loopback, with the real commands.
 
 1. **Late join.** ``facecast serve`` loops a held-out GRID clip (2 kbit/s, one frame
    per packet) for each intra interval; players holding the model start one after

@@ -1,4 +1,4 @@
-"""Frame-rate conversion per interpolation plugin: rebuild the frames in between (issue 5, point 5).
+"""Frame-rate conversion per interpolation plugin: rebuild the frames in between.
 
 A 50 or 60 fps display of a 25 fps stream shows frames between the stream's;
 there is no ground truth for those, so this measures the same operation one

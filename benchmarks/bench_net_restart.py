@@ -1,4 +1,4 @@
-"""A publisher restart does not crash receivers, which resume (issue 5, point 6).
+"""A publisher restart does not crash receivers, which resume.
 
 A player (``facecast play --json``, writing an mp4, stopped by SIGTERM at the end) and a
 publisher on a fixed port; the publisher is killed with SIGKILL (no END message,

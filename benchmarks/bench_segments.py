@@ -1,4 +1,4 @@
-"""Whole against multi-segment (MAM) models on GRID s1's held-out clips (issue 6).
+"""Whole against multi-segment (MAM) models on GRID s1's held-out clips.
 
 Builds (if missing) four models of the first 100 clips into out/bench/segments/:
 ``mam-<ref>.fcm`` (``--segments mam``) and ``whole-<ref>-<t+K>.fcm`` (``--count t + K``,

@@ -1,4 +1,4 @@
-"""Issue 6's validation path: the steps from the paper's MAM to the shipped one, on validation clips.
+"""The MAM's validation path: the steps from the paper's MAM to the shipped one, on validation clips.
 
 Models of the first 80 GRID s1 clips (``out/bench/segments/val/``, built once), each
 measured through the real codec at 2 kbit/s on the first 12 clips they were not built

@@ -1,4 +1,4 @@
-"""Issue 7's figures in one run: align GRID, check the bilabials, build the speech model
+"""The synthesis figures in one run: align GRID, check the bilabials, build the speech model
 and the inventory, synthesise the held-out sentences, and write the side-by-side video.
 
     python benchmarks/bench_speech.py [--corpus DIR] [--split by-name|interleaved]

@@ -12,7 +12,7 @@ defaults) and a summary; writes out/bench/speech_weights-<folds>.json.
 
     python benchmarks/bench_speech_weights.py [--model M] [--inventory I] [--folds five|first-word]
 
-Defaults: the mouth speech model and its inventory (README, issue 7):
+Defaults: the mouth speech model and its inventory (README, "Synthesis"):
     facecast build CORPUS -o out/bench/speech/mouth-centred-by-name.fcm --clips 100 --points mouth --centre-clips
     facecast inventory out/bench/speech/mouth-centred-by-name.fcm CORPUS --align out/speech/align -o out/speech/inventory-by-name.npz
 """

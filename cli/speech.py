@@ -1,4 +1,4 @@
-"""The speech commands of the facecast CLI (issue 7): align, inventory, say, eval synth."""
+"""The speech commands of the facecast CLI: align, inventory, say, eval synth."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The track commands of the facecast CLI (issue 3): track, bootstrap, import-landmarks, eval track."""
+"""The track commands of the facecast CLI: track, bootstrap, import-landmarks, eval track."""
 
 from __future__ import annotations
 

@@ -14,6 +14,7 @@ import re
 from collections.abc import Iterable, Iterator
 from contextlib import closing
 from dataclasses import dataclass, field
+from fractions import Fraction
 from pathlib import Path
 
 import av
@@ -558,6 +559,17 @@ def iter_video(clip: Clip | str | Path) -> Iterator[np.ndarray]:
                 yield _to_rgb(path, frame, i)
 
     return generate()
+
+
+def video_rate(clip: Clip | str | Path) -> Fraction:
+    """The frame rate a video declares (25 if it declares none)."""
+    path = _video_path(clip)
+    try:
+        with av.open(str(path)) as container:
+            rate = container.streams.video[0].average_rate if container.streams.video else None
+    except (av.error.FFmpegError, OSError, ValueError) as exc:
+        raise CorpusError(f"{path}: cannot read video: {exc}") from None
+    return Fraction(rate) if rate else Fraction(25)
 
 
 # --------------------------------------------------------------------------- labelled frames

@@ -8,12 +8,12 @@ they are not tracked (tracking: ``facecast.track.video.tracked_clip_params``).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
-from facecast.corpus.reader import Clip, Corpus, iter_labelled_frames, open_corpus, read_landmarks
+from facecast.corpus.reader import (Clip, Corpus, iter_labelled_frames, open_corpus, read_landmarks,
+                                    video_rate)
 from facecast.model.combined import Model, project
 from facecast.params import ParamFileError, Sequence, read_params
 
@@ -43,7 +43,8 @@ def clip_params(model: Model, corpus: Corpus, keep_images: bool = True):
                 images.append(image)
         if poses:
             yield ClipParams(clip, images, lms, Sequence(np.array(poses), np.array(cs), np.array(pts),
-                                                         len(read_landmarks(clip))))
+                                                         len(read_landmarks(clip)),
+                                                         rate=video_rate(clip)))
 
 
 def input_params(model, path: Path, clip_name: str | None):
@@ -57,6 +58,6 @@ def input_params(model, path: Path, clip_name: str | None):
         if not items:
             raise ParamFileError(f"{clip.landmarks}: no frame with landmarks to encode")
         seq = items[0].sequence
-        return seq.pose, seq.c, Fraction(25), seq.pts, seq.n_periods, clip.name, items[0]
+        return seq.pose, seq.c, seq.rate, seq.pts, seq.n_periods, clip.name, items[0]
     pose, c, rate, pts = read_params(path)
     return pose, c, rate, pts, int(pts[-1]) + 1, path.stem, None

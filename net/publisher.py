@@ -123,20 +123,11 @@ def live_source(model, frames: Iterable, kbps: float, rate: Fraction, intra_seco
 
 def tracked_video_source(model, model_path, path, kbps: float, intra_seconds: float,
                          frames_per_packet: int) -> Source:
-    """A video tracked live (issue 3), encoded one-pass and sent as the tracker goes.
-
-    Written against the tracker's API as it stood while issue 3 was in progress
-    (``Tracker(model, FittingModel(model, appearance=...)).track(rgb) -> TrackedFrame``);
-    a tracker that is missing or has changed is a NetError saying so, not a traceback.
-    """
-    try:
-        from facecast.track.aam import FittingModel
-        from facecast.track.appearance import fitting_appearance
-        from facecast.track.tracker import Tracker
-        from facecast.track.video import video_rate
-    except ImportError as exc:
-        raise NetError(f"{path}: serving a video needs the tracker (facecast.track, issue 3): {exc}; "
-                       "track it to a parameter file with facecast track and serve that") from None
+    """A video tracked live, encoded one-pass and sent as the tracker goes."""
+    from facecast.track.aam import FittingModel
+    from facecast.track.appearance import fitting_appearance
+    from facecast.track.tracker import Tracker
+    from facecast.corpus.reader import video_rate
     from facecast.params import FrameParams
     from facecast.corpus.reader import iter_video
 

@@ -1,4 +1,4 @@
-"""Visual speech synthesis from text by triphone concatenation (issue 7).
+"""Visual speech synthesis from text by triphone concatenation (design paper section 4).
 
 align (phone HMMs, forced alignment in the word boundaries) -> inventory (every
 phone in context with its frames' parameters) -> timing (text or a timing file to

@@ -1,4 +1,4 @@
-"""Segment models (issue 6): the plugin contract, building, the model file, projection, rendering."""
+"""Segment models (the MAM): the plugin contract, building, the model file, projection, rendering."""
 
 from __future__ import annotations
 

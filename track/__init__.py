@@ -1,4 +1,4 @@
-"""Tracking a face through video with a facecast model (issue 3; design paper section 4).
+"""Tracking a face through video with a facecast model (design paper section 4).
 
 * ``aam``: project-out inverse compositional AAM fitting of one image.
 * ``appearance``: the gray appearance it fits (from the model, or from its training frames

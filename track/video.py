@@ -9,27 +9,16 @@ frame's when no face was found at all) and ``landmarks`` (n, 68, 2).
 from __future__ import annotations
 
 from fractions import Fraction
-import av
 import numpy as np
 
 from facecast.model.combined import Model
-from facecast.corpus.reader import Corpus, iter_video, read_landmarks
+from facecast.corpus.reader import Corpus, iter_video, read_landmarks, video_rate
 from facecast.model.clips import ClipParams
 from facecast.errors import CorpusError
 from facecast.params import Sequence, write_params
 from facecast.progress import Progress
 from facecast.track.aam import FittingModel
 from facecast.track.tracker import DEFAULT_THRESHOLD, Tracker, TrackedFrame
-
-
-def video_rate(path) -> Fraction:
-    """The frame rate a video declares (25 if it declares none)."""
-    try:
-        with av.open(str(path)) as container:
-            rate = container.streams.video[0].average_rate if container.streams.video else None
-    except (av.error.FFmpegError, OSError, ValueError) as exc:
-        raise CorpusError(f"{path}: cannot read video: {exc}") from None
-    return Fraction(rate) if rate else Fraction(25)
 
 
 def track_frames(model: Model, fitting: FittingModel, frames, threshold: float = DEFAULT_THRESHOLD,
@@ -77,7 +66,7 @@ def track_video(model: Model, fitting: FittingModel, video, output,
 
 def tracked_clip_params(model: Model, corpus: Corpus, fitting, keep_images: bool = True):
     """Like ``clip_params``, but pose and c come from tracking each clip's video from
-    scratch (issue 3's tracker); the corpus landmarks only choose the frames scored and
+    scratch; the corpus landmarks only choose the frames scored and
     their face region. Every frame is tracked, so each starts from the one before."""
     for clip in corpus.clips:
         video = list(iter_video(clip))
@@ -87,6 +76,6 @@ def tracked_clip_params(model: Model, corpus: Corpus, fitting, keep_images: bool
         if not rows:
             continue
         seq = Sequence(np.array([tracked[i].pose for i in rows]), np.array([tracked[i].c for i in rows]),
-                       np.array(rows), len(truth))
+                       np.array(rows), len(truth), rate=video_rate(clip))
         yield ClipParams(clip, [video[i] for i in rows] if keep_images else [],
                          [truth[i] for i in rows], seq)
