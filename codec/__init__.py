@@ -10,8 +10,8 @@
 from facecast.lazy import lazy_exports
 
 __all__, __getattr__ = lazy_exports(__name__, {
-    ".bitstream": ["Decoder", "FrameParams", "Packet", "StreamHeader", "read_stream", "split_stream",
+    ".bitstream": ["Decoder", "Packet", "StreamHeader", "read_stream", "split_stream",
                    "stream_bytes", "write_stream"],
     ".encoder": ["Encoder", "EncoderSettings", "encode_all", "frames_of"],
-    ".ratecontrol": ["Sequence", "plan_stream", "plan_two_pass"],
+    ".ratecontrol": ["plan_stream", "plan_two_pass"],
 })
