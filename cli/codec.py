@@ -33,10 +33,10 @@ def cmd_encode(args) -> int:
     from facecast.codec.encoder import encode_all
     from facecast.model.modelio import load_model
     from facecast.codec.ratecontrol import plan_stream, plan_two_pass, window_bytes
-    from facecast.params import Sequence
 
     model = load_model(args.model)
-    pose, c, rate, pts, periods, name, item = input_params(model, Path(args.input), args.clip)
+    seq, name, item = input_params(model, Path(args.input), args.clip)
+    rate, periods = seq.rate, seq.n_periods
     segments = getattr(model, "segments", ())
     if item is None and owns_pixels(model):
         raise ModelError(f"{args.input}: a parameter file carries no segment weights, and this "
@@ -44,11 +44,10 @@ def cmd_encode(args) -> int:
                          "mean); encode a corpus clip (--clip), whose frames give the weights, "
                          "or use a whole-face model")
     if args.save_params:
-        write_params(args.save_params, pose, c, rate, pts)
+        write_params(args.save_params, seq)
     if segments and item is None:
         print(f"facecast: warning: {args.input}: a parameter file carries no segment weights; "
               "the segments are sent closed (encode a corpus clip to send them)", file=sys.stderr)
-    seq = Sequence(pose, c, pts, periods)
     with_segments = bool(segments) and item is not None
     if with_segments:
         from facecast.model.segments import sequence_with_segments
@@ -68,7 +67,7 @@ def cmd_encode(args) -> int:
         encoder, packets = encode_all(settings, seq.frames(), schedule)
     size = write_stream(args.output, settings.header, packets)
     seconds = periods / float(rate)
-    summary = {"stream": str(args.output), "input": name, "frames": len(pose), "packets": len(packets),
+    summary = {"stream": str(args.output), "input": name, "frames": len(seq.pose), "packets": len(packets),
                "bytes": size, "header_bytes": encoder.header_bytes,
                "kbps": round(8 * size / seconds / 1000, 4), "kbps_target": args.kbps,
                "max_kbps_any_second": round(8 * max(window_bytes(

@@ -79,7 +79,7 @@ def cmd_say(args) -> int:
     import numpy as np
 
     from facecast.model.modelio import load_model
-    from facecast.params import write_params
+    from facecast.params import Sequence, write_params
     from facecast.speech.inventory import check_model, load_inventory
     from facecast.speech.synth import UnitIndex, synthesise
     from facecast.speech.timing import DurationModel, targets_from_file, targets_from_text
@@ -117,7 +117,7 @@ def cmd_say(args) -> int:
     c, choice = synthesise(index, targets, base=index.background_level())
     pose = np.tile(inv.background_pose, (len(c), 1))
     if args.params:
-        write_params(args.params, pose, c, 25, np.arange(len(c)))
+        write_params(args.params, Sequence(pose, c, rate=inv.fps))
     if args.output:
         if face is None:
             frames = (model.renderer.render(pose[k], c[k], inv.background) for k in range(len(c)))

@@ -80,19 +80,20 @@ class ParamFileError(FacecastError, ValueError):
 
 
 @dataclass(frozen=True)
-class Params:
-    pose: np.ndarray
-    c: np.ndarray
-    fps: Fraction
-    pts: np.ndarray
+class ParamFile:
+    """What a parameter file holds: the clip's parameters, and the tracker's diagnostics."""
+
+    sequence: Sequence
     quality: np.ndarray | None = None
     landmarks: np.ndarray | None = None
 
 
-def write_params(path, pose: np.ndarray, c: np.ndarray, fps: Fraction, pts: np.ndarray,
-                 quality: np.ndarray | None = None, landmarks: np.ndarray | None = None) -> None:
-    fps = Fraction(fps)
-    arrays = dict(pose=np.asarray(pose, np.float64), c=np.asarray(c, np.float64),
+def write_params(path, seq: Sequence, quality: np.ndarray | None = None,
+                 landmarks: np.ndarray | None = None) -> None:
+    """Write ``seq`` (pose, c, pts at its rate) as a parameter file."""
+    fps = Fraction(seq.rate)
+    pts = np.arange(len(seq.pose)) if seq.pts is None else seq.pts
+    arrays = dict(pose=np.asarray(seq.pose, np.float64), c=np.asarray(seq.c, np.float64),
                   fps=np.array([fps.numerator, fps.denominator], np.int64),
                   pts=np.asarray(pts, np.int64))
     if quality is not None:
@@ -104,7 +105,7 @@ def write_params(path, pose: np.ndarray, c: np.ndarray, fps: Fraction, pts: np.n
         np.savez(f, **arrays)
 
 
-def load_params(path) -> Params:
+def load_params(path) -> ParamFile:
     """Every array of a parameter file, checked; the error names the file and the array."""
     path = Path(path)
     try:
@@ -150,12 +151,11 @@ def load_params(path) -> Params:
                                   or landmarks.shape[2] != 2 or landmarks.dtype.kind != "f"):
         raise ParamFileError(f"{path}: landmarks must be ({n}, points, 2) float, is "
                              f"{landmarks.shape} {landmarks.dtype}")
-    return Params(pose.astype(np.float64), c.astype(np.float64), rate, pts.astype(np.int64),
-                  None if quality is None else quality.astype(np.float64),
-                  None if landmarks is None else landmarks.astype(np.float64))
+    seq = Sequence(pose.astype(np.float64), c.astype(np.float64), pts.astype(np.int64), rate=rate)
+    return ParamFile(seq, None if quality is None else quality.astype(np.float64),
+                     None if landmarks is None else landmarks.astype(np.float64))
 
 
-def read_params(path) -> tuple[np.ndarray, np.ndarray, Fraction, np.ndarray]:
-    """(pose, c, fps, pts) of a parameter file, every array checked."""
-    p = load_params(path)
-    return p.pose, p.c, p.fps, p.pts
+def read_params(path) -> Sequence:
+    """The parameters of a parameter file, every array checked."""
+    return load_params(path).sequence

@@ -47,9 +47,9 @@ def clip_params(model: Model, corpus: Corpus, keep_images: bool = True):
                                                          rate=video_rate(clip)))
 
 
-def input_params(model, path: Path, clip_name: str | None):
-    """(pose, c, fps, pts, duration in frames, name, clip params or None) from a parameter
-    file or a corpus folder's clip (whose frames a multi-segment model needs)."""
+def input_params(model, path: Path, clip_name: str | None) -> tuple[Sequence, str, ClipParams | None]:
+    """(parameters, name, clip or None) of a parameter file or of a corpus folder's clip
+    (whose frames and landmarks a multi-segment model needs)."""
     if path.is_dir():
         corpus = open_corpus(path)
         clip = corpus.clip(clip_name) if clip_name else corpus.clips[0]
@@ -57,7 +57,5 @@ def input_params(model, path: Path, clip_name: str | None):
                                  keep_images=bool(getattr(model, "segments", ()))))
         if not items:
             raise ParamFileError(f"{clip.landmarks}: no frame with landmarks to encode")
-        seq = items[0].sequence
-        return seq.pose, seq.c, seq.rate, seq.pts, seq.n_periods, clip.name, items[0]
-    pose, c, rate, pts = read_params(path)
-    return pose, c, rate, pts, int(pts[-1]) + 1, path.stem, None
+        return items[0].sequence, clip.name, items[0]
+    return read_params(path), path.stem, None

@@ -76,17 +76,16 @@ def encoded_source(model, path, kbps: float, intra_seconds: float = 0.5,
     """
     from facecast.codec.encoder import encode_all
     from facecast.codec.ratecontrol import plan_stream, plan_two_pass
-    from facecast.params import Sequence
     from facecast.model.clips import input_params
 
-    pose, c, rate, pts, periods, name, _frames = input_params(model, Path(path), clip)
+    seq, name, _clip = input_params(model, Path(path), clip)
+    rate, periods = seq.rate, seq.n_periods
     from facecast.model.segments import owns_pixels
 
     if owns_pixels(model):
         # Encoded here the segments are sent closed, which an owned mouth cannot afford.
         raise ModelError(f"{path}: this model's segments own the mouth, and serve does not code "
                          "segment weights; `facecast encode` the clip first and serve the stream file")
-    seq = Sequence(pose, c, pts, periods)
     if two_pass:
         settings, schedule = plan_two_pass(model, kbps, seq, rate, intra_seconds=intra_seconds,
                                            frames_per_packet=frames_per_packet)

@@ -362,11 +362,11 @@ def test_a_parameter_file_is_encoded_for_serving(loaded, tmp_path):
     from fractions import Fraction
 
     from facecast.net.publisher import encoded_source
-    from facecast.params import write_params
+    from facecast.params import Sequence, write_params
 
     pose, c = moving_params(loaded, N_FRAMES, seed=3)
     path = tmp_path / "talk.npz"
-    write_params(path, pose, c, Fraction(25), np.arange(N_FRAMES))
+    write_params(path, Sequence(pose, c, np.arange(N_FRAMES), rate=Fraction(25)))
     source = encoded_source(loaded, path, kbps=4.0)
     decoded = reference_decode(source.header, source.packets, loaded)
     assert len(decoded) == N_FRAMES and source.name == "talk"

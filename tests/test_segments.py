@@ -455,11 +455,11 @@ def test_encoding_a_parameter_file_with_an_owning_mam_is_refused_and_writes_noth
         mam, mam_file, held_frames, tmp_path, capsys):
     from fractions import Fraction
 
-    from facecast.params import write_params
+    from facecast.params import Sequence, write_params
 
     pose, c = zip(*[project(mam, image, lm) for _, _, image, lm in held_frames[:5]])
     params = tmp_path / "p.npz"
-    write_params(params, np.array(pose), np.array(c), Fraction(25), np.arange(5))
+    write_params(params, Sequence(np.array(pose), np.array(c), np.arange(5), rate=Fraction(25)))
     out, saved = tmp_path / "s.fcs", tmp_path / "saved.npz"
     code, _, err = _run(["encode", mam_file, params, "-o", out, "--kbps", "2",
                          "--save-params", saved], capsys)

@@ -153,10 +153,10 @@ def test_say_writes_video_and_params(tmp_path, model_and_inventory, capsys):
     m_path, i_path = model_and_inventory
     out, params = tmp_path / "say.mp4", tmp_path / "say.npz"
     assert main([str(a) for a in ["say", m_path, i_path, "bin blue at two", "-o", out, "--params", params]]) == 0
-    p = load_params(params)
+    p = load_params(params).sequence
     with av.open(str(out)) as c:
         n = sum(1 for _ in c.decode(video=0))
-    assert n == len(p.c) and p.fps == 25 and np.array_equal(p.pts, np.arange(n))
+    assert n == len(p.c) and p.rate == 25 and np.array_equal(p.pts, np.arange(n))
     assert "phones" in capsys.readouterr().err
 
 

@@ -105,10 +105,10 @@ def test_params_file_round_trip(model, fitting, held_out, tmp_path):
     out = tmp_path / "p.npz"
     summary = track_video(model, fitting, clip.video, out, progress=False)
     p = load_params(out)
-    assert summary["frames"] == len(frames) == len(p.pose)
-    assert p.c.shape == (len(frames), model.t_combined)
+    assert summary["frames"] == len(frames) == len(p.sequence.pose)
+    assert p.sequence.c.shape == (len(frames), model.t_combined)
     assert p.quality.shape == (len(frames),) and p.landmarks.shape == (len(frames), 68, 2)
-    assert p.fps == 25
+    assert p.sequence.rate == 25
     with np.load(out, allow_pickle=False) as z:      # readable without facecast
         assert set(z.files) >= {"pose", "c", "fps", "pts", "quality", "landmarks"}
 

@@ -42,7 +42,7 @@ def write_tracked(path, model: Model, results: list[TrackedFrame], fps: Fraction
     c = np.stack([r.c for r in results])
     quality = np.array([r.quality for r in results])
     landmarks = np.stack([r.landmarks for r in results])
-    write_params(path, pose, c, fps, np.arange(len(results)), quality=quality, landmarks=landmarks)
+    write_params(path, Sequence(pose, c, rate=fps), quality=quality, landmarks=landmarks)
 
 
 def track_video(model: Model, fitting: FittingModel, video, output,
