@@ -147,43 +147,79 @@ def cmd_relay(args) -> int:
 # ---------------------------------------------------------------- play
 
 
+def _output_requests(args) -> list[tuple[str, str | None, str]]:
+    """(output name, ARG, the option as given) for every output asked for, in order.
+
+    The old flags are outputs by name: ``-o -`` is ``raw``, ``-o PATH`` is
+    ``mp4:PATH``, ``--view PORT`` is ``view:PORT``; then each ``--to NAME[:ARG]``.
+    """
+    from facecast.plugins.outputs import parse_output
+
+    requests = []
+    if args.output == "-":
+        requests.append(("raw", None, "-o -"))
+    elif args.output:
+        requests.append(("mp4", args.output, f"-o {args.output}"))
+    if args.view is not None:
+        requests.append(("view", str(args.view), f"--view {args.view}"))
+    for text in args.to or ():
+        requests.append((*parse_output(text), f"--to {text}"))
+    return requests
+
+
+def _close_all(sinks) -> list[Exception]:
+    errors = []
+    for sink in sinks:
+        try:
+            sink.close()
+        except Exception as exc:        # noqa: BLE001 (reported by the caller, after every sink closed)
+            errors.append(exc)
+    return errors
+
+
+def _open_outputs(args) -> list:
+    """The sinks of every output asked for; if one cannot open, those already open are closed."""
+    from facecast.errors import PluginError
+    from facecast.player.sinks import outputs
+    from facecast.plugins.outputs import OutputContext
+
+    requests = _output_requests(args)
+    plugins = [(outputs.get(name), arg, option) for name, arg, option in requests]  # names first
+    sinks = []
+    try:
+        for plugin, arg, option in plugins:
+            sinks.append(plugin.open(arg, OutputContext(option=option)))
+        on_stdout = [option for sink, (_, _, option) in zip(sinks, plugins)
+                     if getattr(sink, "uses_stdout", False)]
+        if len(on_stdout) > 1:
+            raise PluginError(f"{' and '.join(on_stdout)}: only one output can write to standard output")
+    except BaseException:
+        _close_all(sinks)
+        raise
+    return sinks
+
+
 def cmd_play(args) -> int:
     from facecast.net.receiver import LossModel
     from facecast.net.sockets import load_curve
     from facecast.player.playback import Player
-    from facecast.player.sinks import Mp4Sink, RawSink, ViewSink
 
     curve = load_curve(args.curve_client_secret, args.curve_server_key, None)
     loss = LossModel(args.simulate_loss, args.loss_burst, args.loss_seed) if args.simulate_loss else None
-    sinks, view = [], None
-    raw_out = args.output == "-"
     player = Player(args.connect, args.model, args.cache, args.interp, args.jitter, args.fps,
                     args.size, curve, args.model_endpoint, loss, args.speed)
-    if args.output and not raw_out:
-        sinks.append(Mp4Sink(args.output, lambda: player.timeline.out_fps))
-    if raw_out:
-        sinks.append(RawSink())
-    if args.view is not None:
-        from facecast.player.liveview import LiveView
-        view = LiveView(args.view)
-        sinks.append(ViewSink(view))
-        print(f"facecast: live view at {view.url}", file=sys.stderr, flush=True)
+    sinks = _open_outputs(args)
+    # Raw frames on stdout take it: the JSON summary goes to stderr instead.
+    raw_out = any(getattr(sink, "uses_stdout", False) for sink in sinks)
     player.sinks = sinks
     try:
         with _StopOnSignals() as stop:
             result = player.run(frames=args.frames, timeout_s=args.timeout, stop=stop)
     finally:
-        errors = []
-        for sink in sinks:
-            try:
-                sink.close()
-            except Exception as exc:        # noqa: BLE001 (reported below, after every sink closed)
-                errors.append(exc)
-        if view is not None:
-            view.close()
+        errors = _close_all(sinks)
     if errors:
         raise errors[0]
-    if args.output and not raw_out and result["frames"]:
+    if args.output and args.output != "-" and result["frames"]:
         result["output"] = args.output
     if player.last_frame is not None:
         h, w = player.last_frame.shape[:2]
@@ -269,6 +305,10 @@ def add_commands(subparsers) -> None:
     p.add_argument("--jitter", type=positive_int, default=3, help="jitter buffer in frames (default 3)")
     p.add_argument("--view", type=_port, default=None,
                    help="serve a live view on http://127.0.0.1:PORT/ (0: any free port)")
+    p.add_argument("--to", action="append", default=None, metavar="NAME[:ARG]",
+                   help="also send the frames to this output plugin, repeatable: mp4:PATH, "
+                        "raw[:PATH] (- or none: stdout), view[:PORT], or an installed third-party "
+                        "output (entry-point group facecast.outputs; README \"Plugins\")")
     p.add_argument("--json", action="store_true", help="print one JSON summary at the end")
     p.add_argument("--model", default=None, help="the model to use; a stream for another is refused")
     p.add_argument("--cache", default=None, help="model cache folder (default ~/.cache/facecast/models)")

@@ -6,5 +6,6 @@ __all__, __getattr__ = lazy_exports(__name__, {
     ".liveview": ["LiveView"],
     ".mp4": ["VideoWriteError", "write_mp4"],
     ".playback": ["Player"],
+    ".sinks": ["open_output", "outputs"],
     ".timeline": ["Timeline"],
 })

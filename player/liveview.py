@@ -64,9 +64,12 @@ class LiveViewError(FacecastError, OSError):
 
 
 class LiveView:
-    """An HTTP server on 127.0.0.1:``port`` (0: any free port; see ``.port``)."""
+    """An HTTP server on 127.0.0.1:``port`` (0: any free port; see ``.port``).
 
-    def __init__(self, port: int = 0, quality: int = 85):
+    ``label`` names the option that asked for it in the error (default ``--view PORT``).
+    """
+
+    def __init__(self, port: int = 0, quality: int = 85, label: str | None = None):
         self._cond = threading.Condition()
         self._jpeg: bytes | None = None
         self._serial = 0
@@ -135,7 +138,8 @@ class LiveView:
         try:
             self._server = Server(("127.0.0.1", port), Handler)
         except OSError as exc:
-            raise LiveViewError(f"--view {port}: cannot listen on 127.0.0.1:{port}: {exc.strerror or exc}") from None
+            label = label or f"--view {port}"
+            raise LiveViewError(f"{label}: cannot listen on 127.0.0.1:{port}: {exc.strerror or exc}") from None
         self.port = self._server.server_address[1]
         self.url = f"http://127.0.0.1:{self.port}/"
         self._thread = threading.Thread(target=self._server.serve_forever, name="facecast-liveview",

@@ -1,14 +1,17 @@
 """The player: subscribe, decode, and render the face at display time.
 
-    player = Player("tcp://127.0.0.1:5555", interp="cubic", sinks=[Mp4Sink("out.mp4", 25)])
+    from facecast.player.sinks import open_output
+    player = Player("tcp://127.0.0.1:5555", interp="cubic", sinks=[open_output("mp4", "out.mp4")])
     result = player.run(frames=250)        # the summary ``facecast play --json`` prints
 
 One thread does it all, in a loop: wait on the SUB socket until the next output
 frame is due, hand every message to the Receiver (facecast/net/receiver.py),
 put decoded frames in the Timeline (player/timeline.py: the jitter buffer and
 display clock, with the interpolation plugin), and render each due frame with
-the stream's model into the sinks. The model is the one given (a stream for any
-other is refused), else the cache's, else fetched from the model service.
+the stream's model into the sinks, the opened output plugins (player/sinks.py),
+each handed an ``OutputFrame``: the image and its display time. The model is the
+one given (a stream for any other is refused), else the cache's, else fetched
+from the model service.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from facecast.net.models import ModelCache, fetch_model
 from facecast.net.receiver import ForeignModelError, LossModel, Receiver
 from facecast.net.sockets import MAX_BROADCAST_FRAME, Curve, configure, connect, endpoint_host
 from facecast.player.timeline import Timeline
+from facecast.plugins.outputs import OutputFrame
 
 __all__ = ["Player", "percentile"]
 
@@ -273,9 +277,12 @@ class Player:
             self.vectors.append(np.array(vector))
         if frame is not None:
             self.last_frame = frame
-            state = self.state() if any(type(s).__name__ == "ViewSink" for s in self.sinks) else {}
-            for sink in self.sinks:
-                sink.write(frame, state)
+            if self.sinks:
+                fps = self.timeline.out_fps
+                shown = OutputFrame(frame, sample.index / fps, sample.index, fps, sample.concealed,
+                                    sample.stream_time, self.state)
+                for sink in self.sinks:
+                    sink.write(shown)
 
     def _subscribe(self) -> zmq.Socket:
         sub = configure(self.ctx.socket(zmq.SUB), self.curve, server=False, max_frame=MAX_BROADCAST_FRAME)

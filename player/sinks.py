@@ -1,6 +1,10 @@
-"""Where the player's frames go: an mp4 file, raw frames on a pipe, the live view.
+"""The output plugins' registry and the built-in outputs: an mp4 file, raw frames, the live view.
 
-Each sink has ``write(frame, state)`` (frame: RGB uint8 (h, w, 3)) and ``close()``.
+Each output (``mp4``, ``raw``, ``view``) is an ``Output`` (plugins/outputs.py, where
+the protocol and the table of built-ins are) whose ``open`` returns a ``Sink``:
+``write(frame: OutputFrame)`` at the frame's display time, and ``close()`` once
+at the end. ``outputs`` finds third-party ones through the ``facecast.outputs``
+entry-point group. Code may also build the sinks directly, as the tests do.
 """
 
 from __future__ import annotations
@@ -8,27 +12,31 @@ from __future__ import annotations
 import queue
 import sys
 import threading
+from dataclasses import dataclass
 
 import numpy as np
 
-from facecast.player.mp4 import VideoWriteError, write_mp4
+from facecast.errors import PluginError
+from facecast.plugins.outputs import Output, OutputContext, Sink
+from facecast.plugins.registry import Registry
 
-__all__ = ["Mp4Sink", "RawSink", "ViewSink"]
+__all__ = ["outputs", "open_output", "Mp4Output", "RawOutput", "ViewOutput", "Mp4Sink", "RawSink",
+           "ViewSink"]
 
 
 class Mp4Sink:
     """H.264 mp4 through ``write_mp4``, encoding in its own thread so rendering never waits on x264."""
 
-    def __init__(self, path, fps, crf: int = 18):
-        """``fps``: a number, or a callable asked at the first frame (the stream's rate is known then)."""
+    def __init__(self, path, fps: float | None = None, crf: int = 18):
+        """``fps``: the file's rate; None takes the first frame's (the player's output rate)."""
         self.path, self.fps, self.crf = path, fps, crf
         self._queue: queue.Queue = queue.Queue(maxsize=64)
         self._error: BaseException | None = None
         self._thread: threading.Thread | None = None
         self.count = 0
 
-    def _start(self) -> None:
-        fps = self.fps() if callable(self.fps) else self.fps
+    def _start(self, fps: float) -> None:
+        from facecast.player.mp4 import write_mp4
 
         def frames():
             while True:
@@ -48,13 +56,15 @@ class Mp4Sink:
         self._thread = threading.Thread(target=work, name="facecast-mp4", daemon=True)
         self._thread.start()
 
-    def write(self, frame: np.ndarray, state: dict) -> None:
+    def write(self, frame) -> None:
         if self._thread is None:
-            self._start()
+            self._start(self.fps if self.fps is not None else frame.fps)
         if self._error is None:
-            self._queue.put(frame)
+            self._queue.put(frame.image)
 
     def close(self) -> None:
+        from facecast.player.mp4 import VideoWriteError
+
         if self._thread is None:
             return                             # no frame arrived: the player reports that itself
         self._queue.put(None)
@@ -66,18 +76,21 @@ class Mp4Sink:
 
 
 class RawSink:
-    """Raw rgb24 frames, one after another, on stdout (for ``| ffplay -f rawvideo ...``)."""
+    """Raw rgb24 frames, one after another, on a binary stream (stdout: ``| ffplay -f rawvideo ...``)."""
 
-    def __init__(self, stream=None):
+    def __init__(self, stream=None, owns: bool = False):
+        """``stream`` (default stdout); ``owns``: close it at the end (a file the sink opened)."""
         self.stream = stream or sys.stdout.buffer
+        self.owns = owns
+        self.uses_stdout = stream is None
         self.count = 0
         self.closed_pipe = False
 
-    def write(self, frame: np.ndarray, state: dict) -> None:
+    def write(self, frame) -> None:
         if self.closed_pipe:
             return
         try:
-            self.stream.write(np.ascontiguousarray(frame).tobytes())
+            self.stream.write(np.ascontiguousarray(frame.image).tobytes())
             self.count += 1
         except BrokenPipeError:
             self.closed_pipe = True             # the reader went away; keep playing elsewhere
@@ -87,16 +100,90 @@ class RawSink:
             self.stream.flush()
         except (BrokenPipeError, ValueError):
             pass
+        if self.owns:
+            try:
+                self.stream.close()
+            except (BrokenPipeError, ValueError):
+                pass
 
 
 class ViewSink:
-    """Frames and state to a LiveView."""
+    """Frames and the player's state to a LiveView."""
 
-    def __init__(self, view):
+    def __init__(self, view, owns: bool = False):
+        """``owns``: close ``view`` (its HTTP server) at the end."""
         self.view = view
+        self.owns = owns
 
-    def write(self, frame: np.ndarray, state: dict) -> None:
-        self.view.update(frame, state)
+    def write(self, frame) -> None:
+        self.view.update(frame.image, frame.state())
 
     def close(self) -> None:
-        pass
+        if self.owns:
+            self.view.close()
+
+
+# ---------------------------------------------------------------- the built-in output plugins
+
+
+@dataclass(frozen=True)
+class Mp4Output:
+    name: str = "mp4"
+    description: str = "PATH: an H.264 mp4 file (yuv420p, crf 18), renamed into place at the end"
+    crf: int = 18
+
+    def open(self, arg, context):
+        if not arg:
+            raise PluginError(f"{context.option or 'output mp4'}: needs a file name, mp4:PATH")
+        return Mp4Sink(arg, crf=self.crf)
+
+
+@dataclass(frozen=True)
+class RawOutput:
+    name: str = "raw"
+    description: str = "[PATH]: raw rgb24 frames back to back, to PATH or (- or none) standard output"
+
+    def open(self, arg, context):
+        if arg in (None, "", "-"):
+            sink = RawSink(context.standard_output())
+            sink.uses_stdout = True
+            return sink
+        try:
+            stream = open(arg, "wb")           # a file or a named pipe (blocks until a reader opens it)
+        except OSError as exc:
+            raise PluginError(f"{context.option or 'output raw'}: cannot open {arg}: "
+                              f"{exc.strerror or exc}") from None
+        return RawSink(stream, owns=True)
+
+
+@dataclass(frozen=True)
+class ViewOutput:
+    name: str = "view"
+    description: str = "[PORT]: a live page on http://127.0.0.1:PORT/ (default 0: any free port)"
+
+    def open(self, arg, context):
+        from facecast.player.liveview import LiveView
+
+        option = context.option or f"output view:{arg or ''}"
+        try:
+            port = 0 if arg in (None, "") else int(arg)
+        except ValueError:
+            port = -1
+        if not 0 <= port <= 65535:
+            raise PluginError(f"{option}: expected a TCP port 0-65535 (0: any free), got {arg!r}")
+        view = LiveView(port, label=option)
+        context.log(f"live view at {view.url}")
+        return ViewSink(view, owns=True)
+
+
+def open_output(name: str, arg: str | None = None, context: OutputContext | None = None) -> Sink:
+    """Open the registered output ``name`` with ``arg`` (PluginError lists the known names)."""
+    plugin = outputs.get(name)
+    if context is None:
+        context = OutputContext(option=f"--to {name}" + ("" if arg is None else f":{arg}"))
+    return plugin.open(arg, context)
+
+
+outputs: Registry[Output] = Registry("output", Output, "facecast.outputs")
+for _plugin in (Mp4Output(), RawOutput(), ViewOutput()):
+    outputs.register(_plugin)

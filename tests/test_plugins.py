@@ -158,7 +158,7 @@ def test_entry_point_duplicate_of_a_built_in_names_both(monkeypatch, fresh_regis
 def test_entry_point_missing_a_member_is_named(monkeypatch, fresh_registry, plugin_module):
     fake_entry_points(monkeypatch, fresh_registry.group, [("no-make", "facecast_test_plugin:NoMake")])
     with pytest.raises(PluginError, match="'no-make'.*facecast_test_plugin:NoMake.*make"):
-        fresh_registry.names()
+        fresh_registry.get("no-make")
 
 
 def test_entry_point_that_fails_to_import_is_named(monkeypatch, fresh_registry, plugin_module):

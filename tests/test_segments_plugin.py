@@ -10,47 +10,21 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from cli_helpers import install_example
+
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "facecast-teeth-segment"
 
 
-def _pip_available() -> bool:
-    try:
-        return subprocess.run([sys.executable, "-m", "pip", "--version"], capture_output=True,
-                              timeout=60).returncode == 0
-    except (OSError, subprocess.TimeoutExpired):
-        return False
-
-
 @pytest.fixture(scope="module")
 def plugin_path(tmp_path_factory) -> Path:
-    if not _pip_available():
-        pytest.skip("pip is not available in this environment: cannot install the example plugin")
-    target = tmp_path_factory.mktemp("plugin-site")
-    work = tmp_path_factory.mktemp("plugin-src") / "facecast-teeth-segment"
-    # A copy, so the build leaves no build/ or egg-info in the repository.
-    shutil.copytree(EXAMPLE, work, ignore=shutil.ignore_patterns("build", "*.egg-info"))
-    base = [sys.executable, "-m", "pip", "install", "--no-deps", "--disable-pip-version-check", "-q",
-            "--target", str(target), str(work)]
-    # Offline first, with the build backend already installed; else let pip fetch
-    # setuptools and wheel into an isolated build environment (a fresh venv has neither).
-    done = subprocess.run(base + ["--no-build-isolation", "--no-index"], capture_output=True,
-                          text=True, timeout=300)
-    if done.returncode != 0:
-        done = subprocess.run(base, capture_output=True, text=True, timeout=600)
-    if done.returncode != 0 and ("setuptools" in done.stderr or "bdist_wheel" in done.stderr) and \
-            ("Could not find a version" in done.stderr or "No matching distribution" in done.stderr):
-        pytest.skip("cannot get a build backend (setuptools, wheel) to install the example plugin")
-    assert done.returncode == 0, done.stderr
-    assert list(target.glob("facecast_teeth_segment-*.dist-info/entry_points.txt"))
-    return target
+    return install_example(EXAMPLE, tmp_path_factory, "facecast_teeth_segment")
 
 
 def facecast(args, plugin_path, check=True):
