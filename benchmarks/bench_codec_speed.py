@@ -29,7 +29,8 @@ from facecast.codec.encoder import encode_all  # noqa: E402
 from facecast.model.modelio import load_model  # noqa: E402
 from facecast.codec.ratecontrol import plan_two_pass  # noqa: E402
 from facecast.params import Sequence  # noqa: E402
-from facecast.evaluation.codec import clip_params, held_out_corpus  # noqa: E402
+from facecast.corpus.reader import held_out_corpus  # noqa: E402
+from facecast.model.clips import clip_params  # noqa: E402
 from facecast.corpus.reader import open_corpus  # noqa: E402
 
 

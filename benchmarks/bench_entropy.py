@@ -26,7 +26,8 @@ from facecast.codec.encoder import encode_all
 from facecast.codec.entropy import exp_golomb_bits, ideal_bits
 from facecast.model.modelio import load_model
 from facecast.codec.ratecontrol import plan_two_pass
-from facecast.evaluation.codec import clip_params, held_out_corpus
+from facecast.corpus.reader import held_out_corpus
+from facecast.model.clips import clip_params
 from facecast.corpus.reader import open_corpus
 
 

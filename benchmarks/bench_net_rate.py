@@ -41,7 +41,9 @@ def main(argv=None) -> int:
     from facecast.model.modelio import load_model
     from facecast.codec.encoder import encode_all
     from facecast.codec.ratecontrol import plan_two_pass
-    from facecast.evaluation.codec import clip_params, held_out_corpus
+    from facecast.corpus.reader import held_out_corpus
+    from facecast.model.clips import clip_params
+    from facecast.params import FrameParams
     from facecast.corpus.reader import open_corpus
     from facecast.model.regions import ErrorPool
     from facecast.net.loopback import reference_decode
@@ -73,11 +75,11 @@ def main(argv=None) -> int:
             # The 12.5 fps stream (pts in its own periods) shown at 25 fps.
             tl = Timeline(plugin, 12.5, out_fps=25.0, jitter_frames=3)
             for p in kept:
-                tl.add(1, p // 2, decoded[p], 0, 0.0)
+                tl.add(1, FrameParams.of_vector(p // 2, decoded[p]), 0, 0.0)
             samples = {}
             while True:
                 s = tl.pop()
-                samples[round(2 * s.stream_time)] = s.vector
+                samples[round(2 * s.stream_time)] = s.frame.vector
                 if s.stream_time >= kept[-1] // 2:
                     break
             for p in between:

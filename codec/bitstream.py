@@ -32,11 +32,10 @@ from facecast.codec.quantise import (MAX_OFFSET_CODE, N_CLASSES, OFFSET_UNIT, RH
                                      STEP_TABLE, class_of_variance, predicted_class,
                                      reconstruct, rice_bits)
 from facecast.errors import BitstreamError
-from facecast.params import FrameParams
+from facecast.params import N_POSE, FrameParams
 
 MAGIC = b"FCST"
 VERSION = 1
-N_POSE = 4
 MAX_FRAMES_PER_PACKET = 16
 MAX_PACKET_BYTES = 65535
 VALUE_LIMIT = 2.0 ** 40          # |any decoded parameter| must stay below this

@@ -29,6 +29,9 @@ import numpy as np
 from facecast.errors import FacecastError
 
 
+N_POSE = 4      # a pose is the similarity (a, b, tx, ty)
+
+
 @dataclass(frozen=True, eq=False)
 class FrameParams:
     """One frame's parameters: pts in frame periods, pose (a, b, tx, ty), c (n_c,).
@@ -43,6 +46,16 @@ class FrameParams:
     pose: np.ndarray
     c: np.ndarray
     segments: tuple = ()
+
+    @property
+    def vector(self) -> np.ndarray:
+        """pose then c, one flat vector: what interpolation works on."""
+        return np.concatenate([self.pose, self.c])
+
+    @classmethod
+    def of_vector(cls, pts: int, vector: np.ndarray, segments: tuple = ()) -> "FrameParams":
+        """The inverse of ``vector``."""
+        return cls(pts, vector[:N_POSE], vector[N_POSE:], segments)
 
 
 @dataclass(frozen=True, eq=False)

@@ -25,6 +25,7 @@ import numpy as np
 from facecast.codec.bitstream import Decoder, StreamHeader
 from facecast.errors import BitstreamError, FacecastError
 from facecast.net import wire
+from facecast.params import FrameParams
 
 __all__ = ["Receiver", "Received", "ForeignModelError", "LossModel"]
 
@@ -35,14 +36,12 @@ class ForeignModelError(FacecastError, LookupError):
 
 @dataclass(frozen=True, eq=False)
 class Received:
-    """One decoded frame: its pts on the session's timeline and the vector (pose, then c)."""
+    """One decoded frame, its pts moved onto the session's timeline, and when it came."""
 
     session: int
-    pts: int
-    vector: np.ndarray
+    frame: FrameParams    # the decoder's frame; pts counts the stream header's time base
     send_us: int          # publisher clock when its packet left
     arrival: float        # receiver's clock (the caller's) when its packet arrived
-    segments: tuple = ()  # each segment's weights, or None where closed (multi-segment models)
 
 
 class LossModel:
@@ -167,5 +166,5 @@ class Receiver:
             return []
         self.pts_offset = env.pts_offset
         self.stats["decoded_frames"] += len(frames)
-        return [Received(env.session, env.pts_offset + f.pts, np.concatenate([f.pose, f.c]),
-                         env.send_us, arrival, tuple(f.segments)) for f in frames]
+        return [Received(env.session, FrameParams(env.pts_offset + f.pts, f.pose, f.c, tuple(f.segments)),
+                         env.send_us, arrival) for f in frames]

@@ -44,7 +44,7 @@ def simulate(header, packets, model, interpolator, loss=None, jitter_frames: int
 
     def feed(arrival, frames):
         for got in receiver.handle(frames, arrival):
-            timeline.add(got.session, got.pts, got.vector, got.send_us, arrival)
+            timeline.add(got.session, got.frame, got.send_us, arrival)
 
     while True:
         due = timeline.due_time()

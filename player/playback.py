@@ -27,6 +27,7 @@ from facecast.net import wire
 from facecast.net.models import ModelCache, fetch_model
 from facecast.net.receiver import ForeignModelError, LossModel, Receiver
 from facecast.net.sockets import MAX_BROADCAST_FRAME, Curve, configure, connect, endpoint_host
+from facecast.params import FrameParams
 from facecast.player.timeline import Timeline
 from facecast.plugins.outputs import OutputFrame
 
@@ -35,6 +36,11 @@ __all__ = ["Player", "percentile"]
 
 def percentile(values, q: float) -> float | None:
     return round(float(np.percentile(values, q)), 3) if len(values) else None
+
+
+def _padded(model, c: np.ndarray) -> np.ndarray:
+    """A stream's first n_c weights as the model's t_combined (the rest zero)."""
+    return np.concatenate([c, np.zeros(model.t_combined - len(c))])
 
 
 class Player:
@@ -77,7 +83,6 @@ class Player:
         self.fetched_model: str | None = None
         self._background = None
         self._shift = np.zeros(2)
-        self._segments: list[tuple[int, int, tuple]] = []   # (session, pts, segments), newest last
         self.latencies_ms: list[float] = []
         self.network_ms: list[float] = []
         self.lateness_ms: list[float] = []
@@ -91,8 +96,8 @@ class Player:
         self._sessions_seen: set[int] = set()
         self.last_frame: np.ndarray | None = None
         self.samples = []      # (index, stream_time, concealed) of every output frame, for tests
-        self.keep_vectors = False
-        self.vectors: list[np.ndarray] = []
+        self.keep_frames = False
+        self.shown: list[FrameParams] = []   # every output frame's parameters, if keep_frames
 
     # ------------------------------------------------------------ the model
 
@@ -139,15 +144,14 @@ class Player:
 
     # ------------------------------------------------------------ rendering
 
-    def _canvas(self, model, vector: np.ndarray) -> None:
+    def _canvas(self, model, frame: FrameParams) -> None:
         renderer = model.renderer
         if self.size is not None:
             w, h = self.size
             self._background = np.full((h, w, 3), 128, np.uint8)
             return
         # A crop around the first face, half its size again on every side, even-sized.
-        c = np.concatenate([vector[4:], np.zeros(model.t_combined - len(vector) + 4)])
-        lm = renderer.landmarks(vector[:4], c)
+        lm = renderer.landmarks(frame.pose, _padded(model, frame.c))
         lo, hi = lm.min(axis=0), lm.max(axis=0)
         pad = 0.5 * (hi - lo)
         lo, hi = np.floor(lo - pad), np.ceil(hi + pad)
@@ -155,24 +159,16 @@ class Player:
         self._background = np.full((h, w, 3), 128, np.uint8)
         self._shift = -lo
 
-    def _segments_at(self, stream_time: float) -> tuple:
-        """The segments of the newest decoded frame at or before ``stream_time`` (in frames)."""
-        best = ()
-        for session, pts, segments in self._segments:
-            if session == self.timeline.session and pts <= stream_time + 1e-9:
-                best = segments
-        return best
-
-    def _render(self, vector: np.ndarray, stream_time: float | None = None) -> np.ndarray | None:
+    def _render(self, frame: FrameParams) -> np.ndarray | None:
         model = self.receiver.model
         if model is None:
             return self.last_frame
         if self._background is None:
-            self._canvas(model, vector)
-        pose = np.array(vector[:4], dtype=np.float64)
+            self._canvas(model, frame)
+        pose = np.array(frame.pose, dtype=np.float64)
         pose[2:] += self._shift
-        c = np.concatenate([vector[4:], np.zeros(model.t_combined - len(vector) + 4)])
-        segments = self._segments_at(stream_time) if stream_time is not None and self._segments else ()
+        c = _padded(model, frame.c)
+        segments = frame.segments
         if getattr(model, "segments", ()) and any(w is not None for w in segments):
             from facecast.model.segments import render_with_segments
             weights = list(segments) + [None] * (len(model.segments) - len(segments))
@@ -244,12 +240,7 @@ class Player:
                 self._sessions_seen.add(got.session)
                 self.session_first_s.append(round((arrival - start) / self.speed, 4))
                 self.session_first_wall.append(round(time.time(), 4))
-            self.timeline.add(got.session, got.pts, got.vector, got.send_us, arrival)
-            if got.segments:
-                # Segment weights are not interpolated: a segment opens and closes with
-                # its flag, so each display time shows the newest decoded frame's segments.
-                self._segments.append((got.session, got.pts, got.segments))
-                del self._segments[:-64]
+            self.timeline.add(got.session, got.frame, got.send_us, arrival)
             self.network_ms.append(time.time_ns() / 1e6 - got.send_us / 1e3)
         if self.receiver.header is not header_before and self.receiver.header is not None:
             self.timeline.set_rate(float(self.receiver.header.rate), self.out_fps, self.jitter_frames)
@@ -257,8 +248,7 @@ class Player:
     def emit(self, start: float, now: float) -> None:
         """Render one output frame (the next one) into the sinks."""
         sample = self.timeline.pop()
-        vector = sample.vector
-        frame = self._render(vector, sample.stream_time) if self.render_frames else None
+        frame = self._render(sample.frame) if self.render_frames else None
         wall_us = time.time_ns() / 1e3
         if sample.concealed:
             self.concealed += 1
@@ -273,8 +263,8 @@ class Player:
                      f"{header.model_id if header else '?'}")
         self.rendered += 1
         self.samples.append((sample.index, sample.stream_time, sample.concealed))
-        if self.keep_vectors:
-            self.vectors.append(np.array(vector))
+        if self.keep_frames:
+            self.shown.append(sample.frame)
         if frame is not None:
             self.last_frame = frame
             if self.sinks:

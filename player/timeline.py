@@ -29,6 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from facecast.params import FrameParams
+
 __all__ = ["Timeline", "Sample"]
 
 _EPS = 1e-6
@@ -36,11 +38,17 @@ _EPS = 1e-6
 
 @dataclass(frozen=True, eq=False)
 class Sample:
-    """A vector at one display time, and how it was made."""
+    """The frame at one display time, and how it was made.
+
+    ``frame.pts`` is the output frame's index (at ``out_fps``); pose and c are
+    interpolated at ``stream_time``; segment weights are not interpolated (a segment
+    opens and closes with its flag), so ``frame.segments`` are those of the newest
+    decoded frame at or before it.
+    """
 
     index: int
     stream_time: float
-    vector: np.ndarray
+    frame: FrameParams
     concealed: bool
     newest_send_us: int | None     # send time of the newest decoded frame it used (latency)
     due: float                     # when it should be shown (receiver clock)
@@ -57,11 +65,12 @@ class Timeline:
         self.delay = jitter_frames / self.rate
         self.max_extrapolate = max_extrapolate
         self.keep = keep_frames
-        self.frames: dict[int, tuple[np.ndarray, int]] = {}   # pts -> (vector, send_us)
+        self.frames: dict[int, tuple[np.ndarray, int, tuple]] = {}   # pts -> (vector, send_us, segments)
         self.session: int | None = None
         self.anchor: tuple[float, int, int] | None = None      # (arrival, p0, k0)
         self.next_index = 0
         self.last_vector: np.ndarray | None = None
+        self.last_segments: tuple = ()
         self.last_pts: int | None = None
         self.reanchored = 0
 
@@ -70,7 +79,9 @@ class Timeline:
         self.out_fps = float(out_fps or rate)
         self.delay = jitter_frames / self.rate
 
-    def add(self, session: int, pts: int, vector: np.ndarray, send_us: int, arrival: float) -> None:
+    def add(self, session: int, frame: FrameParams, send_us: int, arrival: float) -> None:
+        """A decoded frame (its pts on the session's timeline) that arrived at ``arrival``."""
+        pts, vector = frame.pts, frame.vector
         if session != self.session:                    # a restart: a new timeline, same output
             self.session = session
             self.frames.clear()
@@ -92,7 +103,7 @@ class Timeline:
             if arrival < expected - 0.5 / self.rate:
                 self.anchor = (a - (expected - arrival), p0, k0)
                 self.reanchored += 1
-        self.frames[pts] = (vector, send_us)
+        self.frames[pts] = (vector, send_us, tuple(frame.segments))
         self.last_pts = pts if self.last_pts is None else max(self.last_pts, pts)
         if len(self.frames) > 2 * self.keep:
             horizon = self._stream_time(self.next_index) - self.keep
@@ -121,7 +132,8 @@ class Timeline:
             if self.last_vector is None:
                 return None
             # Between sessions (a publisher restarting): hold the last frame shown.
-            sample = Sample(self.next_index, math.nan, self.last_vector, True, None, math.nan)
+            held = FrameParams.of_vector(self.next_index, self.last_vector, self.last_segments)
+            sample = Sample(self.next_index, math.nan, held, True, None, math.nan)
             self.next_index += 1
             return sample
         k = self.next_index
@@ -129,7 +141,14 @@ class Timeline:
         vector, concealed, newest = self.sample(s)
         self.next_index += 1
         self.last_vector = vector
-        return Sample(k, s, vector, concealed, newest, self.due_time(k))
+        self.last_segments = self.segments_at(s)
+        return Sample(k, s, FrameParams.of_vector(k, vector, self.last_segments), concealed, newest,
+                      self.due_time(k))
+
+    def segments_at(self, s: float) -> tuple:
+        """The segments of the newest decoded frame at or before stream time ``s``."""
+        at = [p for p in self.frames if p <= s + _EPS]
+        return self.frames[max(at)][2] if at else ()
 
     def skip(self) -> None:
         """Pass over the next output frame without showing it (the display fell behind)."""
@@ -142,7 +161,7 @@ class Timeline:
         known = self.frames
         if lo in known and hi in known:
             if lo == hi:
-                vector, send = known[lo]
+                vector, send, _ = known[lo]
                 return vector, False, send
             concealed = False
         else:

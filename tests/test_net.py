@@ -67,7 +67,7 @@ def _play(endpoint, cache, **kwargs) -> Player:
     kwargs.setdefault("skip_late", None)          # a loaded CI machine must not skip frames here
     kwargs.setdefault("jitter_frames", 12)        # 120 ms of real time at 4x: room for a loaded machine
     player = Player(endpoint, cache_dir=cache, log=lambda text: None, **kwargs)
-    player.keep_vectors = True
+    player.keep_frames = True
     return player
 
 
@@ -87,7 +87,7 @@ def test_late_join_starts_at_the_next_intra_packet_with_the_right_frame(model_fi
     # The first frame shown is exactly the stream's frame at that pts (the loop adds 50 per pass).
     first_pts = round(player.samples[0][1])
     assert first_pts > 0
-    np.testing.assert_allclose(player.vectors[0], expected[first_pts % N_FRAMES], atol=1e-12)
+    np.testing.assert_allclose(player.shown[0].vector, expected[first_pts % N_FRAMES], atol=1e-12)
     assert packets[first_pts % N_FRAMES].intra
 
 
@@ -116,7 +116,7 @@ def test_a_lost_packet_is_concealed_from_its_neighbours(model_file, loaded, tmp_
     with running(pub, source_of(header, packets), speed=SPEED, warmup_s=0.3):
         result = player.run(frames=40, timeout_s=15)
     assert result["lost_packets"] == 1
-    shown = {round(s): (v, concealed) for (k, s, concealed), v in zip(player.samples, player.vectors)}
+    shown = {round(s): (v, concealed) for (k, s, concealed), v in zip(player.samples, (f.vector for f in player.shown))}
     assert 22 in shown and shown[22][1], "frame 22 must be shown, marked concealed"
     np.testing.assert_allclose(shown[22][0], (expected[21] + expected[23]) / 2, atol=1e-9)
     assert result["concealed_frames"] == 1
@@ -170,7 +170,7 @@ def test_a_corrupted_model_is_rejected_and_never_cached(model_file, loaded, tmp_
         thread.join(2)
         router.close(0)
     assert not cache.has(loaded.model_id)
-    assert not any(cache.folder.glob("*.fcm")) if cache.folder.exists() else True
+    assert not cache.folder.exists() or not any(cache.folder.glob("*.fcm*"))   # no file, no partial
 
 
 def test_a_stream_for_another_model_is_refused(model_file, build, stream, tmp_path):
@@ -289,7 +289,7 @@ def test_relay_forwards_and_serves_the_model_from_its_cache(model_file, loaded, 
     assert pub.stats["model_requests"] >= 1            # the relay's fetch, not the player's
     assert ModelCache(tmp_path / "relay-cache").has(loaded.model_id)
     first = round(player.samples[0][1])
-    np.testing.assert_allclose(player.vectors[0], expected[first % N_FRAMES], atol=1e-12)
+    np.testing.assert_allclose(player.shown[0].vector, expected[first % N_FRAMES], atol=1e-12)
 
 
 def test_player_resumes_after_a_publisher_restart(model_file, loaded, stream, tmp_path):

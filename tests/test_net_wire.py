@@ -149,9 +149,9 @@ def test_receiver_decodes_a_clean_stream_exactly(loaded, stream):
     header, packets, expected = stream
     rx = Receiver(lambda h, info: loaded)
     got = [r for m in _messages(header, packets) for r in rx.handle(m, 0.0)]
-    assert [r.pts for r in got] == sorted(expected)
+    assert [r.frame.pts for r in got] == sorted(expected)
     for r in got:
-        np.testing.assert_array_equal(r.vector, expected[r.pts])
+        np.testing.assert_array_equal(r.frame.vector, expected[r.frame.pts])
     assert rx.stats["malformed"] == 0 and rx.stats["lost_packets"] == 0
 
 
@@ -164,7 +164,7 @@ def test_receiver_counts_losses_and_recovers_at_the_next_intra_packet(loaded, st
     assert rx.stats["lost_packets"] <= rx.stats["simulated_drops"]   # a loss at the very end is unseen
     assert rx.stats["lost_packets"] >= rx.stats["simulated_drops"] - 2
     for r in got:                                   # what is decoded is always right
-        np.testing.assert_array_equal(r.vector, expected[r.pts])
+        np.testing.assert_array_equal(r.frame.vector, expected[r.frame.pts])
 
 
 def test_receiver_restart_of_the_publisher_is_a_new_session(loaded, stream):
@@ -195,7 +195,7 @@ def test_fuzz_receiver_never_raises_and_still_decodes(loaded, stream, junk, wher
             for r in rx.handle(m, 0.0):
                 # A flipped bit may decode to other valid values (the bitstream has no checksum;
                 # TCP delivers whole messages), but never to something unusable.
-                assert np.all(np.isfinite(r.vector)) and r.pts >= 0
+                assert np.all(np.isfinite(r.frame.vector)) and r.frame.pts >= 0
     except FacecastError as exc:                   # only a refused model may stop a receiver
         assert type(exc).__name__ == "ForeignModelError", exc
     assert rx.stats["messages"] == len(messages)

@@ -14,6 +14,7 @@ import pytest
 from facecast.codec.bitstream import write_stream
 from facecast.model.modelio import save_model
 from facecast.net.loopback import encode, moving_params
+from facecast.params import FrameParams
 from facecast.player.timeline import Timeline
 from facecast.plugins.interpolation import interpolators
 
@@ -33,6 +34,10 @@ def _line(pts):
     return np.array([pts, 2.0 * pts, 1.0])
 
 
+def _frame(pts):
+    return FrameParams.of_vector(pts, _line(pts))
+
+
 def _timeline(interp="linear", **kwargs):
     return Timeline(interpolators.get(interp), 25.0, **kwargs)
 
@@ -41,7 +46,7 @@ def test_display_clock_follows_pts_not_arrival_times():
     tl = _timeline(jitter_frames=3)
     arrivals = [0.0, 0.1, 0.1, 0.12, 0.3, 0.3]          # bursty arrivals of frames 0..5
     for pts, a in enumerate(arrivals):
-        tl.add(1, pts, _line(pts), 0, a)
+        tl.add(1, _frame(pts), 0, a)
     dues = [tl.due_time(k) for k in range(6)]
     np.testing.assert_allclose(dues, 0.12 + np.arange(6) / 25.0)      # anchor + 3 frames of delay
     out = [tl.pop() for _ in range(6)]
@@ -53,10 +58,10 @@ def test_display_clock_follows_pts_not_arrival_times():
 def test_frame_rate_conversion_interpolates_between_frames(fps):
     tl = _timeline("linear", out_fps=fps)
     for pts in range(20):
-        tl.add(1, pts, _line(pts), 0, 0.0)
+        tl.add(1, _frame(pts), 0, 0.0)
     out = [tl.pop() for _ in range(int(fps * 0.6))]
     for s in out:
-        np.testing.assert_allclose(s.vector, _line(s.stream_time), atol=1e-9)
+        np.testing.assert_allclose(s.frame.vector, _line(s.stream_time), atol=1e-9)
         assert not s.concealed
     assert out[1].stream_time == pytest.approx(25.0 / fps)
     assert out[-1].due - out[0].due == pytest.approx((len(out) - 1) / fps)
@@ -65,30 +70,30 @@ def test_frame_rate_conversion_interpolates_between_frames(fps):
 def test_a_gap_is_filled_from_both_sides_once_the_next_frame_is_there():
     tl = _timeline("cubic")
     for pts in [0, 1, 2, 3, 6, 7, 8]:                    # 4 and 5 lost
-        tl.add(1, pts, _line(pts), 0, 0.0)
+        tl.add(1, _frame(pts), 0, 0.0)
     out = {round(s.stream_time): s for s in (tl.pop() for _ in range(9))}
     assert out[4].concealed and out[5].concealed and not out[6].concealed
-    np.testing.assert_allclose(out[4].vector, _line(4), atol=1e-9)   # a cubic spline keeps a line
-    np.testing.assert_allclose(out[5].vector, _line(5), atol=1e-9)
+    np.testing.assert_allclose(out[4].frame.vector, _line(4), atol=1e-9)   # a cubic spline keeps a line
+    np.testing.assert_allclose(out[5].frame.vector, _line(5), atol=1e-9)
 
 
 def test_a_dry_buffer_extrapolates_a_little_then_holds():
     tl = _timeline("linear", max_extrapolate=2.0)
     for pts in range(4):
-        tl.add(1, pts, _line(pts), 0, 0.0)
+        tl.add(1, _frame(pts), 0, 0.0)
     out = [tl.pop() for _ in range(10)]
     assert all(s.concealed for s in out[4:])
-    np.testing.assert_allclose(out[4].vector, _line(4))               # a line continues ...
-    np.testing.assert_allclose(out[9].vector, _line(5))               # ... for 2 frames, then holds
+    np.testing.assert_allclose(out[4].frame.vector, _line(4))               # a line continues ...
+    np.testing.assert_allclose(out[9].frame.vector, _line(5))               # ... for 2 frames, then holds
 
 
 def test_a_new_session_reanchors_without_a_jump_in_output_frames():
     tl = _timeline()
     for pts in range(5):
-        tl.add(1, pts, _line(pts), 0, 0.0)
+        tl.add(1, _frame(pts), 0, 0.0)
     first = [tl.pop() for _ in range(7)]
-    tl.add(2, 100, _line(100), 0, 5.0)                   # the publisher restarted at pts 100
-    tl.add(2, 101, _line(101), 0, 5.04)
+    tl.add(2, _frame(100), 0, 5.0)                   # the publisher restarted at pts 100
+    tl.add(2, _frame(101), 0, 5.04)
     s = tl.pop()
     assert s.index == first[-1].index + 1 and s.stream_time == 100
     assert tl.due_time() == pytest.approx(5.0 + 3 / 25 + 1 / 25)

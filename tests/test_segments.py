@@ -520,23 +520,31 @@ def test_cli_figure4_draws_the_three_panels_and_refuses_a_whole_model(mam_file, 
 
 def test_the_player_draws_the_newest_decoded_segments(mam, held_frames):
     """The live player shows, at each display time, the segments of the newest frame
-    decoded at or before it; without segments (or before any) it draws the plain render."""
+    decoded at or before it in the same session; without segments it draws the plain render."""
     from types import SimpleNamespace
 
+    from facecast.params import FrameParams
     from facecast.player.playback import Player
+    from facecast.player.timeline import Timeline
+    from facecast.plugins.interpolation import interpolators
 
     _, _, image, lm = next(f for f in held_frames if is_open(mam, f[3])[0])
     pose, c = project(mam, image, lm)
-    weights = segment_weights(mam, image, lm, pose, c)
+    weights = tuple(segment_weights(mam, image, lm, pose, c))
+    closed = (None,) * len(weights)
+    timeline = Timeline(interpolators.get("linear"), 25.0)
+    timeline.add(6, FrameParams(10, pose, c, weights), 0, 0.0)      # a session that ended
+    for pts, segments in ((8, ()), (9, weights), (12, closed)):
+        timeline.add(7, FrameParams(pts, pose, c, segments), 0, 0.0)
+    assert timeline.segments_at(8.5) == ()
+    assert timeline.segments_at(10.0) is weights           # pts 9 is the newest at or before 10
+    assert timeline.segments_at(12.5) is closed
     player = Player("tcp://127.0.0.1:1", size=(image.shape[1], image.shape[0]))
     player.receiver = SimpleNamespace(model=mam, header=None)
-    player.timeline = SimpleNamespace(session=7)
-    vector = np.concatenate([pose, c])
-    plain = player._render(vector, 10.0)
-    player._segments = [(7, 9, tuple(weights)), (7, 12, (None,) * len(weights)), (6, 10, tuple(weights))]
-    drawn = player._render(vector, 10.0)          # pts 9 is the newest at or before 10 (same session)
+    plain = player._render(FrameParams(0, pose, c))
+    drawn = player._render(FrameParams(0, pose, c, timeline.segments_at(10.0)))
     grey = np.full_like(image, 128)
     assert np.array_equal(plain, render(mam, pose, c, grey))
-    assert np.array_equal(drawn, render_with_segments(mam, pose, c, weights, grey))
+    assert np.array_equal(drawn, render_with_segments(mam, pose, c, list(weights), grey))
     assert not np.array_equal(drawn, plain)
-    assert np.array_equal(player._render(vector, 12.5), plain)   # pts 12: every segment closed
+    assert np.array_equal(player._render(FrameParams(0, pose, c, closed)), plain)
