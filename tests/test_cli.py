@@ -92,13 +92,14 @@ def test_eval_reconstruct_held_out_skips_the_training_clips(synthetic_root, tmp_
 
 
 def test_eval_with_nothing_held_out_is_an_error_not_infinite_psnr(built, synthetic_root, capsys):
+    # ``built`` is trained on every clip, so --held-out leaves nothing: exit 2, no JSON, and
+    # one error line naming the corpus (never a result of 0 frames or an infinite PSNR).
     code, out, err = run(["eval", "reconstruct", built, synthetic_root, "--held-out", "--json",
                           "-q"], capsys)
-    if code == 0:
-        result = one_json_object(out)
-        assert result["frames"] > 0 or not math.isinf(result["psnr_db"])
-    else:
-        assert "held" in err and "Traceback" not in err
+    assert code == 2, (code, out, err)
+    _check_refusal(code, out, err, str(synthetic_root))
+    assert re.fullmatch(rf"facecast: error: {re.escape(str(synthetic_root))}: no held-out clips\b.*\n",
+                        err), err
 
 
 def _bad_inputs(tmp_path, built, synthetic_root):

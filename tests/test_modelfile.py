@@ -135,7 +135,10 @@ def test_round_trip_all_dtypes_and_meta(tmp_path):
     mid = write_model_file(p, SAMPLE_META, arrays)
     meta, got, mid2 = read_model_file(p)
     assert mid == mid2 == model_id_of(p)
-    assert len(mid) == 32 and int(mid, 16) >= 0
+    # spec/model.md: the id is the first 16 bytes of the SHA-256 of every byte before the
+    # trailer, as 32 lowercase hex digits; computed here independently of modelfile.py
+    data = p.read_bytes()
+    assert mid == hashlib.sha256(data[:-32]).hexdigest()[:32] == data[-32:-16].hex()
     assert meta == EXPECTED_META
     assert type(meta["flag"]) is bool and type(meta["version"]) is int and type(meta["ratio"]) is float
     assert list(got) == sorted(arrays)

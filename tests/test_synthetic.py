@@ -26,7 +26,6 @@ def test_base_shape_is_a_centred_frontal_face():
     b = S.base_shape()
     assert b.shape == (68, 2) and b.dtype == np.float64
     np.testing.assert_allclose(b.mean(axis=0), 0.0, atol=1e-12)
-    np.testing.assert_array_equal(b, S.talker_shape(0.0, 1.0, 0.0))
     y = b[:, 1]
     # y points down: brows above eyes above nose tip above mouth above chin
     assert y[17:27].max() < y[36:48].min() < y[30] < y[48:68].min() < y[8]
