@@ -207,7 +207,7 @@ def cmd_play(args) -> int:
     curve = load_curve(args.curve_client_secret, args.curve_server_key, None)
     loss = LossModel(args.simulate_loss, args.loss_burst, args.loss_seed) if args.simulate_loss else None
     player = Player(args.connect, args.model, args.cache, args.interp, args.jitter, args.fps,
-                    args.size, curve, args.model_endpoint, loss, args.speed)
+                    args.size, curve, args.model_endpoint, loss, args.speed, renderer=args.renderer)
     sinks = _open_outputs(args)
     # Raw frames on stdout take it: the JSON summary goes to stderr instead.
     raw_out = any(getattr(sink, "uses_stdout", False) for sink in sinks)
@@ -302,6 +302,8 @@ def add_commands(subparsers) -> None:
     p.add_argument("--fps", type=_fps, default=None, help="output frame rate (default the stream's)")
     p.add_argument("--interp", default="linear",
                    help="interpolation plugin: hold | linear | cubic | catmull-rom | ... (default linear)")
+    p.add_argument("--renderer", default="model",
+                   help="renderer plugin: model | ... (default model; entry-point group facecast.renderers)")
     p.add_argument("--jitter", type=positive_int, default=3, help="jitter buffer in frames (default 3)")
     p.add_argument("--view", type=_port, default=None,
                    help="serve a live view on http://127.0.0.1:PORT/ (0: any free port)")

@@ -28,6 +28,7 @@ from facecast.net.models import ModelCache, fetch_model
 from facecast.net.receiver import ForeignModelError, LossModel, Receiver
 from facecast.net.sockets import MAX_BROADCAST_FRAME, Curve, configure, connect, endpoint_host
 from facecast.params import FrameParams
+from facecast.player.renderers import padded_c
 from facecast.player.timeline import Timeline
 from facecast.plugins.outputs import OutputFrame
 
@@ -36,11 +37,6 @@ __all__ = ["Player", "percentile"]
 
 def percentile(values, q: float) -> float | None:
     return round(float(np.percentile(values, q)), 3) if len(values) else None
-
-
-def _padded(model, c: np.ndarray) -> np.ndarray:
-    """A stream's first n_c weights as the model's t_combined (the rest zero)."""
-    return np.concatenate([c, np.zeros(model.t_combined - len(c))])
 
 
 class Player:
@@ -52,9 +48,11 @@ class Player:
                  model_endpoint: str | None = None, loss: LossModel | None = None, speed: float = 1.0,
                  sinks=(), render: bool = True, ctx: zmq.Context | None = None,
                  log=None, max_extrapolate: float = 2.0, skip_late: float | None = 1.0,
-                 resubscribe_s: float = 2.0):
+                 resubscribe_s: float = 2.0, renderer: str = "model"):
+        from facecast.player.renderers import renderers
         from facecast.plugins.interpolation import interpolators
         self.interp = interpolators.get(interp)             # PluginError lists the known names
+        self.renderer = renderers.get(renderer)
         self.endpoint = connect_endpoint
         self.model_path = model_path
         self.cache = ModelCache(cache_dir)
@@ -139,8 +137,7 @@ class Player:
     def _warm(self, model) -> None:
         """Build the renderer's matrices now, before the display clock starts, not at frame 1."""
         if self.render_frames:
-            model.renderer.render(np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(model.t_combined),
-                                  np.zeros((32, 32, 3), np.uint8))
+            self.renderer.prepare(model)
 
     # ------------------------------------------------------------ rendering
 
@@ -151,7 +148,7 @@ class Player:
             self._background = np.full((h, w, 3), 128, np.uint8)
             return
         # A crop around the first face, half its size again on every side, even-sized.
-        lm = renderer.landmarks(frame.pose, _padded(model, frame.c))
+        lm = renderer.landmarks(frame.pose, padded_c(model, frame.c))
         lo, hi = lm.min(axis=0), lm.max(axis=0)
         pad = 0.5 * (hi - lo)
         lo, hi = np.floor(lo - pad), np.ceil(hi + pad)
@@ -166,14 +163,9 @@ class Player:
         if self._background is None:
             self._canvas(model, frame)
         pose = np.array(frame.pose, dtype=np.float64)
-        pose[2:] += self._shift
-        c = _padded(model, frame.c)
-        segments = frame.segments
-        if getattr(model, "segments", ()) and any(w is not None for w in segments):
-            from facecast.model.segments import render_with_segments
-            weights = list(segments) + [None] * (len(model.segments) - len(segments))
-            return render_with_segments(model, pose, c, weights[:len(model.segments)], self._background)
-        return model.renderer.render(pose, c, self._background)
+        pose[2:] += self._shift            # into the canvas cropped around the first face
+        moved = FrameParams(frame.pts, pose, frame.c, frame.segments)
+        return self.renderer.render(model, moved, self._background)
 
     # ------------------------------------------------------------ state
 
@@ -270,7 +262,7 @@ class Player:
             if self.sinks:
                 fps = self.timeline.out_fps
                 shown = OutputFrame(frame, sample.index / fps, sample.index, fps, sample.concealed,
-                                    sample.stream_time, self.state)
+                                    sample.stream_time, self.state, sample.frame)
                 for sink in self.sinks:
                     sink.write(shown)
 

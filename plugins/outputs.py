@@ -38,8 +38,8 @@ run), ``time_s`` (its display time in seconds from the first output frame:
 ``index / fps``; a frame the player skipped because it fell behind leaves a gap),
 ``index``, ``fps`` (the output rate: the stream's, or ``--fps``), ``concealed``
 (the vector was interpolated across a loss or extrapolated), ``stream_time``
-(in stream frames; NaN while holding between publisher sessions) and
-``state()``, the player's state (model, bitrate, loss, latency) as plain JSON
+(in stream frames; NaN while holding between publisher sessions), ``params``
+(the ``FrameParams`` it was rendered from) and ``state()``, the player's state (model, bitrate, loss, latency) as plain JSON
 values, computed when called. Sizes and rates are known at the first frame, so
 a sink that needs them starts there.
 
@@ -61,6 +61,7 @@ from typing import BinaryIO, Protocol
 import numpy as np
 
 from facecast.errors import PluginError
+from facecast.params import FrameParams
 
 __all__ = ["Output", "Sink", "OutputFrame", "OutputContext", "parse_output"]
 
@@ -76,6 +77,8 @@ class OutputFrame:
     concealed: bool = False
     stream_time: float = float("nan")
     state: Callable[[], dict] = field(default=dict, repr=False)
+    params: FrameParams | None = None     # the parameters it was rendered from (an avatar
+                                          # output may want them rather than the pixels)
 
 
 def _log(text: str) -> None:
