@@ -35,6 +35,7 @@ import json  # noqa: E402
 import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
 from fractions import Fraction  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -158,17 +159,7 @@ def envelope_rows(table: dict, codecs: list[str]) -> list[dict]:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--corpus", default=str(CORPUS))
-    ap.add_argument("--model", nargs="+", default=[str(ROOT / "out" / "bench" / "build-100-mean.fcm")],
-                    help="one or more model files (each its own curve)")
-    ap.add_argument("--clips", type=int, default=10, help="held-out clips (default 10)")
-    ap.add_argument("--kbps", type=float, nargs="+", default=[0.5, 1.0, 2.0, 4.0, 8.0])
-    ap.add_argument("--codecs", nargs="+", default=list(CODECS))
-    ap.add_argument("-o", "--output", default=str(ROOT / "out" / "bench" / "codec_rd"),
-                    help="writes OUTPUT.json and OUTPUT.png")
-    ap.add_argument("--replot", action="store_true", help="only redraw OUTPUT.png from OUTPUT.json")
-    args = ap.parse_args()
+    args = _parse_args()
     if args.replot:
         result = json.loads(Path(args.output + ".json").read_text())
         result["envelope"] = envelope_rows(result["table"], [n for n in CODECS if n in result["table"]])
@@ -177,10 +168,7 @@ def main() -> int:
         print(json.dumps(result))
         return 0
     models = [load_model(m) for m in args.model]
-    labels = [f"t={m.t_combined} ({100 * m.meta.get('combined_explained', m.meta.get('variance', 0)):.0f}%)"
-              for m in models]
-    if len(set(labels)) < len(labels):            # the same model size twice: name the files too
-        labels = [f"{Path(f).stem} {la}" for f, la in zip(args.model, labels)]
+    labels = _model_labels(models, args.model)
     corpus = open_corpus(need_corpus(Path(args.corpus)))
     for m in models:                              # clips held out of every model
         corpus = held_out_corpus(m, corpus)
@@ -192,55 +180,16 @@ def main() -> int:
     started = time.perf_counter()
     for clip in corpus.clips:
         items = [next(iter(clip_params(m, Corpus(corpus.root, (clip,))))) for m in models]
-        item = items[0]
         video = list(iter_video(clip))                     # every frame, for the video codecs
-        h, w = video[0].shape[:2]
-        x0, y0 = crop_origin(item.landmarks, (h, w))
-        crops = [np.ascontiguousarray(f[y0:y0 + CROP_H, x0:x0 + CROP_W]) for f in video]
-        index = {int(p): i for i, p in enumerate(item.sequence.pts)}     # video frame -> row
-        masks = {p: region_masks(item.landmarks[i] - [x0, y0], (CROP_H, CROP_W))["face"]
-                 for p, i in index.items()}
+        crop = _crop_of(items[0], video)
         seconds += len(video) / FPS
         for model, label, it in zip(models, labels, items):
-            seq = it.sequence
-            for p, i in index.items():
-                plain = render(model, seq.pose[i], seq.c[i], video[p])[y0:y0 + CROP_H, x0:x0 + CROP_W]
-                unquantised[label].add(crops[p], plain, masks[p])
-            for kbps in args.kbps:
-                settings, schedule = plan_two_pass(model, kbps, seq)
-                _, packets = encode_all(settings, seq.frames(), schedule)
-                data = stream_bytes(settings.header, packets)
-                header, packet_bytes = split_stream(data)
-                decoder = Decoder(header, model)
-                decoded = {f.pts: f for pk in packet_bytes for f in decoder.decode(pk)}
-                ours[(label, kbps)].bytes += len(data)
-                last = None
-                for p in index:
-                    f = decoded.get(p, last)
-                    last = f
-                    face = render(model, f.pose, f.c, video[p])[y0:y0 + CROP_H, x0:x0 + CROP_W]
-                    ours[(label, kbps)].add(crops[p], face, masks[p])
+            _facecast_points(model, it.sequence, video, crop, args.kbps,
+                             {k: ours[(label, k)] for k in args.kbps}, unquantised[label])
         for name in args.codecs:
-            for value in CODECS[name][3]:
-                size, out = conventional(name, crops, value)
-                pool = theirs[(name, value)]
-                pool.bytes += size
-                for p in index:
-                    pool.add(crops[p], out[p], masks[p])
+            _conventional_points(name, crop, {v: theirs[(name, v)] for v in CODECS[name][3]})
         print(f"{clip.name}: done ({time.perf_counter() - started:.0f} s)", file=sys.stderr)
-
-    def kbps_of(pool):
-        return 8 * pool.bytes / seconds / 1000
-
-    curves = {label: [{"kbps_target": k, "kbps": round(kbps_of(ours[(label, k)]), 4),
-                       "psnr_db": round(ours[(label, k)].psnr(), 3)} for k in args.kbps] for label in labels}
-    table = {"facecast": curves[labels[0]], "facecast_models": curves,
-             "facecast_unquantised_psnr_db": round(unquantised[labels[0]].psnr(), 3),
-             "facecast_unquantised_by_model": {la: round(p.psnr(), 3) for la, p in unquantised.items()}}
-    for name in args.codecs:
-        table[name] = [{"crf": v, "kbps": round(kbps_of(theirs[(name, v)]), 3),
-                        "psnr_db": round(theirs[(name, v)].psnr(), 3)} for v in CODECS[name][3]]
-
+    curves, table = _rd_table(args, labels, ours, unquantised, theirs, seconds)
     codecs = [n for n in CODECS if n in table]
     out = {"benchmark": "codec_rd", "clips": len(corpus.clips), "seconds_of_video": round(seconds, 2),
            "crop": [CROP_W, CROP_H], "model_id": models[0].model_id, "t_combined": models[0].t_combined,
@@ -255,6 +204,104 @@ def main() -> int:
     plot(out, args.output + ".png")
     print(json.dumps(out))
     return 0
+
+
+def _parse_args() -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--corpus", default=str(CORPUS))
+    ap.add_argument("--model", nargs="+", default=[str(ROOT / "out" / "bench" / "build-100-mean.fcm")],
+                    help="one or more model files (each its own curve)")
+    ap.add_argument("--clips", type=int, default=10, help="held-out clips (default 10)")
+    ap.add_argument("--kbps", type=float, nargs="+", default=[0.5, 1.0, 2.0, 4.0, 8.0])
+    ap.add_argument("--codecs", nargs="+", default=list(CODECS))
+    ap.add_argument("-o", "--output", default=str(ROOT / "out" / "bench" / "codec_rd"),
+                    help="writes OUTPUT.json and OUTPUT.png")
+    ap.add_argument("--replot", action="store_true", help="only redraw OUTPUT.png from OUTPUT.json")
+    return ap.parse_args()
+
+
+def _model_labels(models: list, files: list[str]) -> list[str]:
+    """Each model's curve label: its t and explained variance (and its file, if those repeat)."""
+    labels = [f"t={m.t_combined} ({100 * m.meta.get('combined_explained', m.meta.get('variance', 0)):.0f}%)"
+              for m in models]
+    if len(set(labels)) < len(labels):            # the same model size twice: name the files too
+        labels = [f"{Path(f).stem} {la}" for f, la in zip(files, labels)]
+    return labels
+
+
+@dataclass(frozen=True)
+class _Crop:
+    """A clip's fixed face crop: the cropped frames, and per frame with landmarks its
+    parameter row and face mask (in crop coordinates)."""
+
+    x0: int
+    y0: int
+    crops: list[np.ndarray]      # every video frame, cropped
+    index: dict[int, int]        # video frame -> parameter row
+    masks: dict[int, np.ndarray]
+
+    def cut(self, image: np.ndarray) -> np.ndarray:
+        return image[self.y0:self.y0 + CROP_H, self.x0:self.x0 + CROP_W]
+
+
+def _crop_of(item, video: list[np.ndarray]) -> _Crop:
+    """The crop centred on the clip's mean landmark position."""
+    h, w = video[0].shape[:2]
+    x0, y0 = crop_origin(item.landmarks, (h, w))
+    crops = [np.ascontiguousarray(f[y0:y0 + CROP_H, x0:x0 + CROP_W]) for f in video]
+    index = {int(p): i for i, p in enumerate(item.sequence.pts)}     # video frame -> row
+    masks = {p: region_masks(item.landmarks[i] - [x0, y0], (CROP_H, CROP_W))["face"]
+             for p, i in index.items()}
+    return _Crop(x0, y0, crops, index, masks)
+
+
+def _facecast_points(model, seq, video: list[np.ndarray], crop: _Crop, kbps_list: list[float],
+                     pools: dict[float, Pool], unquantised: Pool) -> None:
+    """Pool one clip's unquantised render and, per rate, its decoded faces (and bytes)."""
+    for p, i in crop.index.items():
+        plain = crop.cut(render(model, seq.pose[i], seq.c[i], video[p]))
+        unquantised.add(crop.crops[p], plain, crop.masks[p])
+    for kbps in kbps_list:
+        settings, schedule = plan_two_pass(model, kbps, seq)
+        _, packets = encode_all(settings, seq.frames(), schedule)
+        data = stream_bytes(settings.header, packets)
+        header, packet_bytes = split_stream(data)
+        decoder = Decoder(header, model)
+        decoded = {f.pts: f for pk in packet_bytes for f in decoder.decode(pk)}
+        pools[kbps].bytes += len(data)
+        last = None
+        for p in crop.index:
+            f = decoded.get(p, last)
+            last = f
+            face = crop.cut(render(model, f.pose, f.c, video[p]))
+            pools[kbps].add(crop.crops[p], face, crop.masks[p])
+
+
+def _conventional_points(name: str, crop: _Crop, pools: dict[int, Pool]) -> None:
+    """Pool one clip through codec ``name`` at each of its CRF values."""
+    for value in CODECS[name][3]:
+        size, out = conventional(name, crop.crops, value)
+        pool = pools[value]
+        pool.bytes += size
+        for p in crop.index:
+            pool.add(crop.crops[p], out[p], crop.masks[p])
+
+
+def _rd_table(args, labels: list[str], ours: dict, unquantised: dict, theirs: dict,
+              seconds: float) -> tuple[dict, dict]:
+    """(facecast's curve per model label, the table of every codec's (kbps, PSNR) points)."""
+    def kbps_of(pool):
+        return 8 * pool.bytes / seconds / 1000
+
+    curves = {label: [{"kbps_target": k, "kbps": round(kbps_of(ours[(label, k)]), 4),
+                       "psnr_db": round(ours[(label, k)].psnr(), 3)} for k in args.kbps] for label in labels}
+    table = {"facecast": curves[labels[0]], "facecast_models": curves,
+             "facecast_unquantised_psnr_db": round(unquantised[labels[0]].psnr(), 3),
+             "facecast_unquantised_by_model": {la: round(p.psnr(), 3) for la, p in unquantised.items()}}
+    for name in args.codecs:
+        table[name] = [{"crf": v, "kbps": round(kbps_of(theirs[(name, v)]), 3),
+                        "psnr_db": round(theirs[(name, v)].psnr(), 3)} for v in CODECS[name][3]]
+    return curves, table
 
 
 def plot(result: dict, path: str) -> None:

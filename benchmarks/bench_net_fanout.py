@@ -36,79 +36,116 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from facecast.codec.bitstream import read_stream
-    from facecast.net import wire
 
     path = stream_file(2.0, 0.5)
     _, expected = read_stream(path)
     pproc, pinfo = serve(path)
     rproc, rinfo = relay(pinfo["bound"])
     ctx = zmq.Context()
-    socks = []
-    for _ in range(args.receivers):
-        s = ctx.socket(zmq.SUB)
-        s.setsockopt(zmq.LINGER, 0)
-        s.setsockopt(zmq.RCVHWM, 100000)
-        s.setsockopt(zmq.SUBSCRIBE, wire.TOPIC)
-        s.connect(rinfo["bound"])
-        socks.append(s)
-    poller = zmq.Poller()
-    for s in socks:
-        poller.register(s, zmq.POLLIN)
-    counters = [[] for _ in socks]
-    bad_bytes = [0] * len(socks)
-    malformed = [0] * len(socks)
-    delays_ms = []
-    index = {id(s): i for i, s in enumerate(socks)}
-    started = time.monotonic()
-    listen_from = None
+    socks = _subscribers(ctx, args.receivers, rinfo["bound"])
     try:
-        while True:
-            now = time.monotonic()
-            if listen_from is None and all(counters):
-                listen_from = now
-            if listen_from is not None and now - listen_from > args.seconds:
-                break
-            if now - started > args.seconds + 60:
-                raise SystemExit("receivers never all got a packet within 60 s")
-            for sock, _ in poller.poll(100):
-                i = index[id(sock)]
-                while True:
-                    try:
-                        frames = sock.recv_multipart(zmq.NOBLOCK)
-                    except zmq.Again:
-                        break
-                    try:
-                        msg = wire.parse_message(frames)
-                    except wire.WireError:
-                        malformed[i] += 1
-                        continue
-                    if msg.envelope.kind != wire.PACKET:
-                        continue
-                    n = msg.envelope.counter
-                    counters[i].append(n)
-                    if msg.packet != expected[n % len(expected)]:
-                        bad_bytes[i] += 1
-                    delays_ms.append(time.time_ns() / 1e6 - msg.envelope.send_us / 1e3)
+        received = _listen(socks, expected, args.seconds)
     finally:
         for s in socks:
             s.close(0)
         ctx.term()
         stop(rproc)
         stop(pproc)
+    result = _fanout_result(args, received)
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / "net_fanout.json").write_text(json.dumps(result, indent=1))
+    print(json.dumps(result))
+    return 0 if result["receivers_without_loss"] == args.receivers else 1
+
+
+def _subscribers(ctx: zmq.Context, n: int, address: str) -> list[zmq.Socket]:
+    """``n`` SUB sockets on the relay, subscribed to the stream's topic."""
+    from facecast.net import wire
+
+    socks = []
+    for _ in range(n):
+        s = ctx.socket(zmq.SUB)
+        s.setsockopt(zmq.LINGER, 0)
+        s.setsockopt(zmq.RCVHWM, 100000)
+        s.setsockopt(zmq.SUBSCRIBE, wire.TOPIC)
+        s.connect(address)
+        socks.append(s)
+    return socks
+
+
+class _Received:
+    """What each receiver got: PACKET counters in arrival order, and its faults."""
+
+    def __init__(self, n: int):
+        self.counters = [[] for _ in range(n)]
+        self.bad_bytes = [0] * n
+        self.malformed = [0] * n
+        self.delays_ms = []
+
+
+def _listen(socks: list[zmq.Socket], expected: list[bytes], seconds: float) -> _Received:
+    """Poll every socket until all have a packet, then for ``seconds`` more."""
+    poller = zmq.Poller()
+    for s in socks:
+        poller.register(s, zmq.POLLIN)
+    received = _Received(len(socks))
+    index = {id(s): i for i, s in enumerate(socks)}
+    started = time.monotonic()
+    listen_from = None
+    while True:
+        now = time.monotonic()
+        if listen_from is None and all(received.counters):
+            listen_from = now
+        if listen_from is not None and now - listen_from > seconds:
+            break
+        if now - started > seconds + 60:
+            raise SystemExit("receivers never all got a packet within 60 s")
+        for sock, _ in poller.poll(100):
+            _drain(sock, index[id(sock)], expected, received)
+    return received
+
+
+def _drain(sock: zmq.Socket, i: int, expected: list[bytes], received: _Received) -> None:
+    """Read every message waiting on receiver ``i``'s socket, checking each PACKET."""
+    from facecast.net import wire
+
+    while True:
+        try:
+            frames = sock.recv_multipart(zmq.NOBLOCK)
+        except zmq.Again:
+            break
+        try:
+            msg = wire.parse_message(frames)
+        except wire.WireError:
+            received.malformed[i] += 1
+            continue
+        if msg.envelope.kind != wire.PACKET:
+            continue
+        n = msg.envelope.counter
+        received.counters[i].append(n)
+        if msg.packet != expected[n % len(expected)]:
+            received.bad_bytes[i] += 1
+        received.delays_ms.append(time.time_ns() / 1e6 - msg.envelope.send_us / 1e3)
+
+
+def _fanout_result(args, received: _Received) -> dict:
+    """The benchmark's figures: receivers without loss, packets lost or corrupt, delays."""
+    counters, bad_bytes, malformed = received.counters, received.bad_bytes, received.malformed
+    delays_ms = received.delays_ms
     gaps = []
     for c in counters:
         c = np.array(c, dtype=np.int64)
         gaps.append(int(np.sum(np.diff(c) - 1)) if len(c) > 1 else 0)
     ok = [g == 0 and b == 0 and m == 0 and len(c) > 1 for g, b, m, c in
           zip(gaps, bad_bytes, malformed, counters)]
-    received = [len(c) for c in counters]
-    result = {
+    counts = [len(c) for c in counters]
+    return {
         "receivers": args.receivers, "seconds": args.seconds, "fps": 25,
         "receivers_without_loss": sum(ok),
         "packets_lost_total": int(sum(gaps)),
         "packets_corrupt_total": int(sum(bad_bytes)),
         "malformed_total": int(sum(malformed)),
-        "packets_per_receiver_min": min(received), "packets_per_receiver_max": max(received),
+        "packets_per_receiver_min": min(counts), "packets_per_receiver_max": max(counts),
         "packets_per_receiver_expected": int(args.seconds * 25),
         "delay_ms_p50": round(float(np.percentile(delays_ms, 50)), 3),
         "delay_ms_p99": round(float(np.percentile(delays_ms, 99)), 3),
@@ -116,10 +153,6 @@ def main(argv=None) -> int:
         "machine": "shared 2-core machine, loaded by other jobs; publisher and relay in their own "
                    "processes, the 100 SUB sockets in this one (count and check, no rendering)",
     }
-    OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "net_fanout.json").write_text(json.dumps(result, indent=1))
-    print(json.dumps(result))
-    return 0 if sum(ok) == args.receivers else 1
 
 
 if __name__ == "__main__":

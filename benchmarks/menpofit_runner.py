@@ -75,13 +75,33 @@ def main() -> int:
     args = p.parse_args()
     cv2.setNumThreads(1)              # one core, as on the facecast side
 
-    from menpo.feature import no_op
-    from menpofit.aam import (HolisticAAM, LucasKanadeAAMFitter, ProjectOutInverseCompositional,
-                              WibergInverseCompositional)
-
     corpus = Path(args.corpus)
+    images = _labelled_images(corpus, Path(args.labels), args.channels)
+    aam, fitter, build_seconds = _aam_fitter(images, args)
+    mean = aam.reference_shape.points[:, ::-1]                # (x, y)
+    unit = mean - mean.mean(axis=0)
+    unit /= np.linalg.norm(unit)
+    run = _Tracking()
+    for clip in args.clips:
+        _track_clip(fitter, unit, corpus, clip, args, run)
+    e = np.asarray(run.errors)
+    json.dump({
+        "side": "menpofit", "algorithm": args.algorithm, "channels": args.channels,
+        "diagonal": args.diagonal, "iterations": args.iterations, "clips": len(args.clips),
+        "frames": run.frames, "scored_frames": len(e),
+        "nme": round(float(e.mean()), 5), "nme_p95": round(float(np.percentile(e, 95)), 5),
+        "lost_frames": int((e > 0.05).sum()), "frames_without_detection": run.no_detection,
+        "fps": round(run.frames / run.seconds, 2), "cpu_fps": round(run.frames / run.cpu_seconds, 2),
+        "build_seconds": round(build_seconds, 1),
+    }, sys.stdout)
+    print()
+    return 0
+
+
+def _labelled_images(corpus: Path, labels: Path, channels: str) -> list:
+    """The frames the labels file lists, as menpo images with their corpus landmarks."""
     pairs = []
-    for line in Path(args.labels).read_text().splitlines():
+    for line in labels.read_text().splitlines():
         body = line.split("#", 1)[0].split()
         if len(body) == 2:
             pairs.append((body[0], int(body[1])))
@@ -91,10 +111,19 @@ def main() -> int:
         video = next((corpus / "video").glob(f"{clip}.*"))
         for i, frame in enumerate(frames_of(video)):
             if i == index:
-                image = to_image(frame, args.channels)
+                image = to_image(frame, channels)
                 image.landmarks["PTS"] = pointcloud(lm[i])
                 images.append(image)
                 break
+    return images
+
+
+def _aam_fitter(images: list, args):
+    """(the HolisticAAM of ``images``, its Lucas-Kanade fitter, seconds the AAM took to build)."""
+    from menpo.feature import no_op
+    from menpofit.aam import (HolisticAAM, LucasKanadeAAMFitter, ProjectOutInverseCompositional,
+                              WibergInverseCompositional)
+
     t0 = time.perf_counter()
     aam = HolisticAAM(images, group="PTS", diagonal=args.diagonal, scales=(0.5, 1.0),
                       holistic_features=no_op, verbose=False)
@@ -102,48 +131,53 @@ def main() -> int:
     algorithm = WibergInverseCompositional if args.algorithm == "wiberg" else ProjectOutInverseCompositional
     fitter = LucasKanadeAAMFitter(aam, lk_algorithm_cls=algorithm, n_shape=[5, 15],
                                   n_appearance=[30, 100])
-    mean = aam.reference_shape.points[:, ::-1]                # (x, y)
-    unit = mean - mean.mean(axis=0)
-    unit /= np.linalg.norm(unit)
+    return aam, fitter, build_seconds
 
-    errors, seconds, cpu_seconds, frames, no_detection = [], 0.0, 0.0, 0, 0
-    for clip in args.clips:
-        lm = np.load(corpus / "landmarks" / f"{clip}.npy", allow_pickle=False)
-        video = next((corpus / "video").glob(f"{clip}.*"))
-        shape = None
-        for i, frame in enumerate(frames_of(video)):
-            image = to_image(frame, args.channels)
-            start, cpu_start = time.perf_counter(), time.process_time()
+
+class _Tracking:
+    """Sums over the tracked clips."""
+
+    def __init__(self):
+        self.errors: list[float] = []
+        self.seconds = 0.0
+        self.cpu_seconds = 0.0
+        self.frames = 0
+        self.no_detection = 0
+
+
+def _start_shape(frame: np.ndarray, unit: np.ndarray) -> np.ndarray | None:
+    """The unit mean shape placed in the detector's box by facecast's rule, or None."""
+    box = detect(frame)
+    if box is None:
+        return None
+    x, y, w, h = box
+    centre = np.array([x + w / 2 + BOX_OFFSET[0] * w, y + h / 2 + BOX_OFFSET[1] * w])
+    return unit * BOX_SCALE * w + centre
+
+
+def _track_clip(fitter, unit: np.ndarray, corpus: Path, clip: str, args, run: _Tracking) -> None:
+    """Track one clip, each frame from the previous fit (the first from a detection)."""
+    lm = np.load(corpus / "landmarks" / f"{clip}.npy", allow_pickle=False)
+    video = next((corpus / "video").glob(f"{clip}.*"))
+    shape = None
+    for i, frame in enumerate(frames_of(video)):
+        image = to_image(frame, args.channels)
+        start, cpu_start = time.perf_counter(), time.process_time()
+        if shape is None:
+            shape = _start_shape(frame, unit)
             if shape is None:
-                box = detect(frame)
-                if box is None:
-                    no_detection += 1
-                    seconds += time.perf_counter() - start
-                    cpu_seconds += time.process_time() - cpu_start
-                    frames += 1
-                    continue
-                x, y, w, h = box
-                centre = np.array([x + w / 2 + BOX_OFFSET[0] * w, y + h / 2 + BOX_OFFSET[1] * w])
-                shape = unit * BOX_SCALE * w + centre
-            result = fitter.fit_from_shape(image, pointcloud(shape), max_iters=args.iterations)
-            shape = result.final_shape.points[:, ::-1].copy()
-            seconds += time.perf_counter() - start
-            cpu_seconds += time.process_time() - cpu_start
-            frames += 1
-            if i < len(lm) and np.all(np.isfinite(lm[i])):
-                errors.append(nme(shape, lm[i].astype(np.float64)))
-    e = np.asarray(errors)
-    json.dump({
-        "side": "menpofit", "algorithm": args.algorithm, "channels": args.channels,
-        "diagonal": args.diagonal, "iterations": args.iterations, "clips": len(args.clips),
-        "frames": frames, "scored_frames": len(e),
-        "nme": round(float(e.mean()), 5), "nme_p95": round(float(np.percentile(e, 95)), 5),
-        "lost_frames": int((e > 0.05).sum()), "frames_without_detection": no_detection,
-        "fps": round(frames / seconds, 2), "cpu_fps": round(frames / cpu_seconds, 2),
-        "build_seconds": round(build_seconds, 1),
-    }, sys.stdout)
-    print()
-    return 0
+                run.no_detection += 1
+                run.seconds += time.perf_counter() - start
+                run.cpu_seconds += time.process_time() - cpu_start
+                run.frames += 1
+                continue
+        result = fitter.fit_from_shape(image, pointcloud(shape), max_iters=args.iterations)
+        shape = result.final_shape.points[:, ::-1].copy()
+        run.seconds += time.perf_counter() - start
+        run.cpu_seconds += time.process_time() - cpu_start
+        run.frames += 1
+        if i < len(lm) and np.all(np.isfinite(lm[i])):
+            run.errors.append(nme(shape, lm[i].astype(np.float64)))
 
 
 if __name__ == "__main__":

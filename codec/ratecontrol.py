@@ -30,6 +30,7 @@ PAMI 23(6), 2001 (the shape weight W_s).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from fractions import Fraction
 
@@ -372,35 +373,16 @@ def plan_stream(model, kbps: float, rate: Fraction | float = 25, sample: list[Se
     weights = distortion_weights(model)
     seg_var = segment_variances_of(model)
     seg_weights = segment_distortion_weights(model)
-    t = model.t_combined
     seg_rho = fit_segment_rho_codes(sample or [], [min(255, len(v)) for v in seg_var])
-    if sample:
-        poses = np.concatenate([s.pose for s in sample])
-        diffs = np.concatenate([np.diff(s.pose, axis=0) for s in sample if len(s.pose) > 1] or
-                               [np.zeros((1, N_POSE))])
-        pose_mean, pose_sd = poses.mean(axis=0), poses.std(axis=0) + 1e-9
-        pose_diff_sd = diffs.std(axis=0) + 1e-9
-        rho_codes = fit_rho_codes(sample, t)
-    else:
-        pose_mean, pose_sd, pose_diff_sd = pose_statistics(model)
-        rho_codes = tuple(DEFAULT_RHO_CODES[i] if i < len(DEFAULT_RHO_CODES) else DEFAULT_RHO_CODE
-                          for i in range(t))
+    pose_mean, pose_sd, pose_diff_sd, rho_codes = _pose_and_predictors(model, sample)
     variances = np.concatenate([pose_sd ** 2, model.combined_variances])
     budget = int(kbps * 1000 / 8) if hold_rate else None
     target = kbps * RATE_MARGIN
-
-    # The fine rate control, f in [0, 1] (more bits as f grows): the RDO multiplier
-    # from 4x to 1/4x its default, or the dead-zone rounding from 0.1 to 0.5.
-    def knobs(f: float) -> tuple[float, float]:
-        if rdo > 0:
-            return rounding, rdo * 4.0 ** (1.0 - 2.0 * f)
-        return 0.1 + 0.4 * f, 0.0
-
-    f0 = 0.5 if rdo > 0 else (rounding - 0.1) / 0.4
+    f0 = 0.5 if rdo > 0 else (rounding - 0.1) / 0.4       # where _fine_knobs gives rdo, rounding
 
     def settings_at(theta: float, f: float, budget_bytes=budget) -> EncoderSettings:
         alloc = allocate(weights, variances, theta, seg_weights, seg_var)
-        rnd, mu = knobs(f)
+        rnd, mu = _fine_knobs(f, rounding, rdo)
         meta = {"kbps_target": kbps, "theta": theta, "n_c": alloc.n_c, "rounding": rnd, "rdo": mu,
                 "predicted_distortion_mse": alloc.distortion}
         s = make_settings(model, alloc, rate, pose_mean, pose_sd, pose_diff_sd, rho_codes,
@@ -415,9 +397,53 @@ def plan_stream(model, kbps: float, rate: Fraction | float = 25, sample: list[Se
             return measure_sample(s, sample, weights, seg_weights)
         return gaussian_kbps(s, weights, variances, pose_diff_sd), s.meta["predicted_distortion_mse"]
 
-    # 1. The water level, by bisection of log(theta): rate falls as theta rises.
     wv = weights * variances
     top = max([wv.max()] + [w * float(np.max(v)) for w, v in zip(seg_weights, seg_var)])
+    theta = _bisect_water_level(measure, top, f0, target)
+    best_theta, best_f, best_kbps, best_distortion = _best_fine_control(measure, theta, f0, target)
+    settings = settings_at(best_theta, best_f)
+    settings.meta["kbps_planned"] = round(best_kbps, 4)
+    settings.meta["distortion_planned_mse"] = round(best_distortion, 4)
+    settings.meta["rd_bound_kbps"] = round(rd_bound(wv, best_distortion) * fps / 1000, 4)
+    return settings
+
+
+# (kbit/s, weighted distortion) of the plan at a water level and a fine setting.
+_Measure = Callable[[float, float], tuple[float, float]]
+
+
+def _pose_and_predictors(model, sample: list[Sequence] | None):
+    """(pose mean, pose SD, frame-to-frame pose SD, c predictor codes) for a plan: measured
+    on the sample if there is one, else the model's training poses and GRID's profile."""
+    t = model.t_combined
+    if sample:
+        poses = np.concatenate([s.pose for s in sample])
+        diffs = np.concatenate([np.diff(s.pose, axis=0) for s in sample if len(s.pose) > 1] or
+                               [np.zeros((1, N_POSE))])
+        pose_mean, pose_sd = poses.mean(axis=0), poses.std(axis=0) + 1e-9
+        pose_diff_sd = diffs.std(axis=0) + 1e-9
+        return pose_mean, pose_sd, pose_diff_sd, fit_rho_codes(sample, t)
+    pose_mean, pose_sd, pose_diff_sd = pose_statistics(model)
+    rho_codes = tuple(DEFAULT_RHO_CODES[i] if i < len(DEFAULT_RHO_CODES) else DEFAULT_RHO_CODE
+                      for i in range(t))
+    return pose_mean, pose_sd, pose_diff_sd, rho_codes
+
+
+def _fine_knobs(f: float, rounding: float, rdo: float) -> tuple[float, float]:
+    """(rounding, RDO multiplier) at the fine rate control's setting ``f`` in [0, 1].
+
+    More bits as f grows: the RDO multiplier from 4x to 1/4x its default, or (without
+    RDO) the dead-zone rounding from 0.1 to 0.5.
+    """
+    if rdo > 0:
+        return rounding, rdo * 4.0 ** (1.0 - 2.0 * f)
+    return 0.1 + 0.4 * f, 0.0
+
+
+def _bisect_water_level(measure: _Measure, top: float, f0: float, target: float) -> float:
+    """The finest water level whose rate at fine setting ``f0`` is within ``target``
+    (to 20 halvings of log theta), or the coarsest tried, ``4 top``, if none is."""
+    # Bisection of log(theta): rate falls as theta rises.
     lo, hi = math.log(top * 1e-7), math.log(top * 4)
     if measure(math.exp(hi), f0)[0] <= target:
         for _ in range(20):
@@ -426,8 +452,13 @@ def plan_stream(model, kbps: float, rate: Fraction | float = 25, sample: list[Se
                 lo = mid
             else:
                 hi = mid
-    theta = math.exp(hi)
-    # 2. Steps come in eighth-octaves, so rate moves in jumps of several per cent;
+    return math.exp(hi)
+
+
+def _best_fine_control(measure: _Measure, theta: float, f0: float,
+                       target: float) -> tuple[float, float, float, float]:
+    """(theta, f, kbps, distortion): the least distorting plan near ``theta`` within ``target``."""
+    # Steps come in eighth-octaves, so rate moves in jumps of several per cent;
     # the fine control fills the gap. Try this level with more bits from it and the
     # next finer level with fewer, and keep whichever distorts less.
     candidates = [(theta, f0, 1.0), (theta * 2 ** -0.25, 0.0, f0)]
@@ -446,11 +477,7 @@ def plan_stream(model, kbps: float, rate: Fraction | float = 25, sample: list[Se
             best = (th, f_lo, k, d)
     if best is None:
         best = (theta, f0) + measure(theta, f0)
-    settings = settings_at(best[0], best[1])
-    settings.meta["kbps_planned"] = round(best[2], 4)
-    settings.meta["distortion_planned_mse"] = round(best[3], 4)
-    settings.meta["rd_bound_kbps"] = round(rd_bound(wv, best[3]) * fps / 1000, 4)
-    return settings
+    return best
 
 
 # ---------------------------------------------------------------- the Gaussian rate model

@@ -14,6 +14,7 @@ reconstruct``, so both PSNRs measure the face alone and compare with it.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -52,6 +53,29 @@ def rd_bounds(model: Model, seq: Sequence, distortion: float) -> tuple[float, fl
     return rd_bound(w * marginal, distortion), rd_bound(w * innovation, distortion)
 
 
+@dataclass
+class _CodecTally:
+    """What ``eval_codec`` sums over the clips."""
+
+    coded: ErrorPool = field(default_factory=ErrorPool)    # the decoded frames' errors
+    plain: ErrorPool = field(default_factory=ErrorPool)    # the unquantised parameters' errors
+    sharp: Sharpness = field(default_factory=Sharpness)
+    total_bytes: int = 0
+    header_bytes: int = 0
+    periods: int = 0
+    frames: int = 0
+    n_clips: int = 0
+    dropped: int = 0
+    worst_second: float = 0.0
+    n_c: list[int] = field(default_factory=list)
+    enc_seconds: float = 0.0
+    dec_seconds: float = 0.0
+    sse: float = 0.0
+    bound_bits: float = 0.0
+    innovation_bits: float = 0.0
+    fps: float = 25.0                   # the last clip's frame rate
+
+
 def eval_codec(model: Model, corpus: Corpus, kbps: float, held_out: bool = True,
                clips: int | None = None, plan: str = "two-pass",
                training_sample: list[Sequence] | None = None, intra_seconds: float = 0.5,
@@ -76,100 +100,128 @@ def eval_codec(model: Model, corpus: Corpus, kbps: float, held_out: bool = True,
         shared = plan_stream(model, kbps, 25, sample=training_sample, intra_seconds=intra_seconds,
                              frames_per_packet=frames_per_packet)
     weights = distortion_weights(model)
-    coded, plain, sharp = ErrorPool(), ErrorPool(), Sharpness()
+    tally = _CodecTally()
     if model.segments and not render_frames:
         raise ValueError("a multi-segment model needs the frames (render_frames) for its segment weights")
-    total_bytes = header_bytes = periods = frames = n_clips = dropped = 0
-    worst_second, n_c, enc_seconds, dec_seconds = 0.0, [], 0.0, 0.0
-    sse, bound_bits, innovation_bits = 0.0, 0.0, 0.0
-    fps = 25.0
     params = clip_params(model, corpus, keep_images=render_frames) if fitting is None else \
         tracked_clip_params(model, corpus, fitting, keep_images=render_frames)
-    clips = track(params, f"codec at {kbps:g} kbit/s", total=len(corpus.clips), enabled=progress)
-    for item in clips:
-        seq = item.sequence
-        if model.segments:          # each open segment's weights, against the projected c
-            seq = sequence_with_segments(model, seq, item.images, item.landmarks)
-        plain_segments = seq.segments
-        if shared is None:
-            settings, schedule = plan_two_pass(model, kbps, seq, intra_seconds=intra_seconds,
-                                               frames_per_packet=frames_per_packet)
-        else:
-            settings, schedule = shared, {}
-        fps = float(settings.header.rate)
-        if model.segments:
-            # Segment weights are residuals on the render of the c the decoder holds:
-            # code once to learn it, then again (same plan) with the weights against
-            # it, as `facecast encode` does.
-            first = code_and_decode(settings, seq, schedule, model)[1]
-            seq = sequence_with_segments(model, seq, item.images, item.landmarks,
-                                         {pts: (f.pose, f.c) for pts, f in first.items()})
-        start = time.perf_counter()
-        encoder, packets = encode_all(settings, seq.frames(), schedule)
-        enc_seconds += time.perf_counter() - start
-        data = stream_bytes(settings.header, packets)          # what a stream file holds
-        header, packet_bytes = split_stream(data)
-        decoder = Decoder(header, model)
-        start = time.perf_counter()
-        decoded = {f.pts: f for p in packet_bytes for f in decoder.decode(p)}
-        dec_seconds += time.perf_counter() - start
-        seconds = window_bytes(encoder.header_bytes, packets, fps, encoder.header_time)
-        worst_second = max([worst_second] + [8 * b / 1000 for b in seconds])
-        x = np.concatenate([seq.pose, seq.c], axis=1)
-        clip_sse, last = 0.0, None
-        for i, frame in enumerate(seq.frames()):
-            f = decoded.get(frame.pts, last)          # a dropped frame shows the last one decoded
-            dropped += frame.pts not in decoded
-            last = f
-            if f is not None:
-                xq = np.concatenate([f.pose, f.c, np.zeros(model.t_combined - len(f.c))])
-                clip_sse += float((weights * (x[i] - xq) ** 2).sum())
-            if render_frames:
-                image, lm = item.images[i], item.landmarks[i]
-                plain.add(image, _rebuild(model, seq.pose[i], seq.c[i],
-                                          plain_segments[i] if plain_segments else None, image), lm)
-                if f is not None:
-                    out = _rebuild(model, f.pose, f.c, f.segments, image)
-                    coded.add(image, out, lm)
-                    add_sharpness(sharp, model, image, lm, {"coded": out})
-        memoryless, first_order = rd_bounds(model, seq, clip_sse / len(x))
-        bound_bits += memoryless * len(x)
-        innovation_bits += first_order * len(x)
-        sse += clip_sse
-        total_bytes += len(data)
-        header_bytes += encoder.header_bytes
-        periods += seq.n_periods
-        frames += len(x)
-        n_clips += 1
-        n_c.append(settings.header.n_c)
-    if frames == 0:
+    for item in track(params, f"codec at {kbps:g} kbit/s", total=len(corpus.clips), enabled=progress):
+        seq, plain_segments, settings, schedule = _clip_plan(model, kbps, item, shared,
+                                                             intra_seconds, frames_per_packet)
+        tally.fps = float(settings.header.rate)
+        _code_and_measure(model, item, seq, plain_segments, settings, schedule, weights,
+                          render_frames, tally)
+    if tally.frames == 0:
         raise CorpusError(f"{corpus.root}: no frame with landmarks to encode")
-    duration = periods / fps
+    return _codec_figures(model, kbps, plan, tally, render_frames, fitting)
+
+
+def _clip_plan(model: Model, kbps: float, item: ClipParams, shared, intra_seconds: float,
+               frames_per_packet: int | None):
+    """(sequence to code, the unquantised segment weights, settings, q schedule) of one clip."""
+    seq = item.sequence
+    if model.segments:          # each open segment's weights, against the projected c
+        seq = sequence_with_segments(model, seq, item.images, item.landmarks)
+    plain_segments = seq.segments
+    if shared is None:
+        settings, schedule = plan_two_pass(model, kbps, seq, intra_seconds=intra_seconds,
+                                           frames_per_packet=frames_per_packet)
+    else:
+        settings, schedule = shared, {}
+    if model.segments:
+        # Segment weights are residuals on the render of the c the decoder holds:
+        # code once to learn it, then again (same plan) with the weights against
+        # it, as `facecast encode` does.
+        first = code_and_decode(settings, seq, schedule, model)[1]
+        seq = sequence_with_segments(model, seq, item.images, item.landmarks,
+                                     {pts: (f.pose, f.c) for pts, f in first.items()})
+    return seq, plain_segments, settings, schedule
+
+
+def _code_and_measure(model: Model, item: ClipParams, seq: Sequence, plain_segments, settings,
+                      schedule, weights: np.ndarray, render_frames: bool,
+                      tally: _CodecTally) -> None:
+    """Encode and decode one clip (timed), and add its rate and errors to ``tally``."""
+    start = time.perf_counter()
+    encoder, packets = encode_all(settings, seq.frames(), schedule)
+    tally.enc_seconds += time.perf_counter() - start
+    data = stream_bytes(settings.header, packets)          # what a stream file holds
+    header, packet_bytes = split_stream(data)
+    decoder = Decoder(header, model)
+    start = time.perf_counter()
+    decoded = {f.pts: f for p in packet_bytes for f in decoder.decode(p)}
+    tally.dec_seconds += time.perf_counter() - start
+    seconds = window_bytes(encoder.header_bytes, packets, tally.fps, encoder.header_time)
+    tally.worst_second = max([tally.worst_second] + [8 * b / 1000 for b in seconds])
+    n = len(seq.pose)
+    clip_sse = _frame_errors(model, item, seq, plain_segments, decoded, weights, render_frames,
+                             tally)
+    memoryless, first_order = rd_bounds(model, seq, clip_sse / n)
+    tally.bound_bits += memoryless * n
+    tally.innovation_bits += first_order * n
+    tally.sse += clip_sse
+    tally.total_bytes += len(data)
+    tally.header_bytes += encoder.header_bytes
+    tally.periods += seq.n_periods
+    tally.frames += n
+    tally.n_clips += 1
+    tally.n_c.append(settings.header.n_c)
+
+
+def _frame_errors(model: Model, item: ClipParams, seq: Sequence, plain_segments, decoded: dict,
+                  weights: np.ndarray, render_frames: bool, tally: _CodecTally) -> float:
+    """The clip's weighted parameter error (sum over frames); its dropped frames, and with
+    ``render_frames`` its pixel errors and sharpness, added to ``tally``."""
+    x = np.concatenate([seq.pose, seq.c], axis=1)
+    clip_sse, last = 0.0, None
+    for i, frame in enumerate(seq.frames()):
+        f = decoded.get(frame.pts, last)          # a dropped frame shows the last one decoded
+        tally.dropped += frame.pts not in decoded
+        last = f
+        if f is not None:
+            xq = np.concatenate([f.pose, f.c, np.zeros(model.t_combined - len(f.c))])
+            clip_sse += float((weights * (x[i] - xq) ** 2).sum())
+        if render_frames:
+            image, lm = item.images[i], item.landmarks[i]
+            tally.plain.add(image, _rebuild(model, seq.pose[i], seq.c[i],
+                                            plain_segments[i] if plain_segments else None, image), lm)
+            if f is not None:
+                out = _rebuild(model, f.pose, f.c, f.segments, image)
+                tally.coded.add(image, out, lm)
+                add_sharpness(tally.sharp, model, image, lm, {"coded": out})
+    return clip_sse
+
+
+def _codec_figures(model: Model, kbps: float, plan: str, tally: _CodecTally, render_frames: bool,
+                   fitting) -> dict:
+    """The figures of ``facecast eval codec`` from the clips' sums."""
+    coded, plain, frames = tally.coded, tally.plain, tally.frames
+    duration = tally.periods / tally.fps
     out = {
         "frames": frames,
-        "clips": n_clips,
+        "clips": tally.n_clips,
         "kbps_target": kbps,
-        "kbps": round(8 * total_bytes / duration / 1000, 4),
+        "kbps": round(8 * tally.total_bytes / duration / 1000, 4),
         "psnr_db": round(coded.psnr("face"), 3) if render_frames else None,
         "psnr_unquantised_db": round(plain.psnr("face"), 3) if render_frames else None,
         "psnr_loss_db": round(plain.psnr("face") - coded.psnr("face"), 3) if render_frames else None,
         "mouth_psnr_db": round(coded.psnr("mouth"), 3) if render_frames else None,
         "eyes_psnr_db": round(coded.psnr("eyes"), 3) if render_frames else None,
-        "mouth_sharpness_ratio": finite_or_none(sharp.ratio("coded"), 4) if render_frames else None,
+        "mouth_sharpness_ratio": finite_or_none(tally.sharp.ratio("coded"), 4) if render_frames else None,
         "segments": [s.name for s in model.segments],
-        "bytes": total_bytes,
-        "header_bytes": header_bytes,
+        "bytes": tally.total_bytes,
+        "header_bytes": tally.header_bytes,
         "duration_s": round(duration, 3),
-        "max_kbps_any_second": round(worst_second, 4),
-        "n_c_mean": round(float(np.mean(n_c)), 2),
-        "dropped_frames": int(dropped),
-        "weighted_distortion_mse": round(sse / frames, 4),
-        "rd_bound_kbps": round(bound_bits / duration / 1000, 4),
-        "rd_bound_first_order_kbps": round(innovation_bits / duration / 1000, 4),
+        "max_kbps_any_second": round(tally.worst_second, 4),
+        "n_c_mean": round(float(np.mean(tally.n_c)), 2),
+        "dropped_frames": int(tally.dropped),
+        "weighted_distortion_mse": round(tally.sse / frames, 4),
+        "rd_bound_kbps": round(tally.bound_bits / duration / 1000, 4),
+        "rd_bound_first_order_kbps": round(tally.innovation_bits / duration / 1000, 4),
         "plan": plan,
         "parameters": "landmarks" if fitting is None else "tracked",
-        "encode_fps": round(frames / enc_seconds, 1) if enc_seconds else None,
-        "decode_fps": round(frames / dec_seconds, 1) if dec_seconds else None,
+        "encode_fps": round(frames / tally.enc_seconds, 1) if tally.enc_seconds else None,
+        "decode_fps": round(frames / tally.dec_seconds, 1) if tally.dec_seconds else None,
         "model_id": model.model_id,
         "t_combined": model.t_combined,
     }

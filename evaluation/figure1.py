@@ -111,7 +111,7 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse.linalg
 
-from facecast.model.build import (collect_shapes, hull_area, make_reference,
+from facecast.model.build import (collect_shapes, make_reference, reference_area,
                                   sample_appearance)
 from facecast.model.pca import modes_for
 from facecast.model.procrustes import generalised_procrustes
@@ -533,28 +533,62 @@ def run_figure1(corpus: Corpus | str | Path, output: str | Path,
     """
     if repeats < 1:
         raise ModelError(f"repeats: must be at least 1, got {repeats}")
-    fractions = tuple(sorted(float(f) for f in fractions))
-    ts = tuple(sorted(int(t) for t in ts))
-    if not fractions or not all(0.0 < f < 1.0 for f in fractions):
-        raise ModelError(f"fractions: each must be in (0, 1), got {fractions}")
-    if not ts or ts[0] < 1:
-        raise ModelError(f"ts: each must be a positive whole number, got {ts}")
+    fractions, ts = _check_targets(fractions, ts)
     if not isinstance(corpus, Corpus):
         corpus = open_corpus(corpus)
     output = Path(output)
     output.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     t0 = time.monotonic()
-
-    # Pass 1 and the single reference frame (as build_model makes it).
-    training = collect_shapes(corpus, progress)
+    training, n_pixels, dim, gram = _shapes_and_gram(corpus, progress, timings)
     n = len(training.frames)
-    mean, _, _ = generalised_procrustes(training.shapes)
-    area = float(np.mean([hull_area(s) for s in training.shapes[:: max(1, n // 500)]]))
-    ref, _ = make_reference(mean, "mean", None, area)
-    timings["shapes_s"] = time.monotonic() - t0
+    plan = [(m, 1 if m >= n else repeats) for m in resolve_sizes(sizes, n)]
+    t = time.monotonic()
+    runs = _run_models(gram, training.shapes, plan, np.random.default_rng(seed), fractions, ts,
+                       method, progress)
+    timings["models_s"] = time.monotonic() - t
+    del gram
 
-    # Pass 2 and the Gram matrix; the appearance matrix is freed straight after.
+    stats, count_rows = _count_table(plan, fractions, runs.counts)
+    t_stats, t_rows = _captured_table(plan, ts, runs.captured)
+    paths = _write_tables(output, fractions, ts, count_rows, t_rows, runs.per_model)
+    paths["png"] = plot_figure1(
+        stats, output / "figure1.png",
+        subtitle=(f"{Path(corpus.root).name}: {n} frames, {training.shapes.shape[1]} landmarks, "
+                  f"{n_pixels} pixels; {repeats} models per point, error bars \u00b12 SD"))
+    timings["total_s"] = time.monotonic() - t0
+    result = _run_record(corpus, training, n_pixels, dim, plan, seed, fractions, ts, runs, stats,
+                         timings)
+    paths["json"] = output / "figure1.json"
+    paths["json"].write_text(json.dumps(result, indent=2) + "\n")
+    if progress:
+        print(f"wrote {paths['csv']}, {paths['t_csv']}, {paths['models_csv']}, {paths['png']}, "
+              f"{paths['json']} ({n} frames, {sum(r for _, r in plan)} models, "
+              f"{timings['total_s']:.0f} s)", file=sys.stderr)
+    result.update(paths, stats=stats, t_stats=t_stats)
+    return result
+
+
+def _check_targets(fractions: Sequence[float], ts: Sequence[int]) -> tuple[tuple, tuple]:
+    """``fractions`` and ``ts`` sorted as tuples, each checked."""
+    fractions = tuple(sorted(float(f) for f in fractions))
+    ts = tuple(sorted(int(t) for t in ts))
+    if not fractions or not all(0.0 < f < 1.0 for f in fractions):
+        raise ModelError(f"fractions: each must be in (0, 1), got {fractions}")
+    if not ts or ts[0] < 1:
+        raise ModelError(f"ts: each must be a positive whole number, got {ts}")
+    return fractions, ts
+
+
+def _shapes_and_gram(corpus: Corpus, progress: bool, timings: dict[str, float]):
+    """(training shapes, reference pixels, appearance dimension, appearance Gram) of every
+    usable frame: pass 1, the single reference frame (as build_model makes it), pass 2."""
+    t = time.monotonic()
+    training = collect_shapes(corpus, progress)
+    mean, _, _ = generalised_procrustes(training.shapes)
+    ref, _ = make_reference(mean, "mean", None, reference_area(training.shapes))
+    timings["shapes_s"] = time.monotonic() - t
+    # The appearance matrix is freed as soon as its Gram matrix is formed.
     t = time.monotonic()
     data = sample_appearance(corpus, ref, training, progress)
     dim = data.shape[1]
@@ -563,19 +597,27 @@ def run_figure1(corpus: Corpus | str | Path, output: str | Path,
     gram = appearance_gram(data, progress=progress)
     del data
     timings["gram_s"] = time.monotonic() - t
+    return training, ref.n_pixels, dim, gram
 
-    size_list = resolve_sizes(sizes, n)
-    plan = [(m, 1 if m >= n else repeats) for m in size_list]
-    rng = np.random.default_rng(seed)
-    min_count = max(ts)
-    upto = max(fractions)
-    per_model: list[list] = []
-    counts: dict[int, np.ndarray] = {}
-    captured: dict[int, np.ndarray] = {}
-    solver: dict[int, set[str]] = {}
-    size_time: dict[int, float] = {}
+
+@dataclass(frozen=True)
+class _ModelRuns:
+    """What every model of the run gave, by size m."""
+
+    per_model: list[list]              # rows of figure1_models.csv
+    counts: dict[int, np.ndarray]      # (repeats, fractions) counts
+    captured: dict[int, np.ndarray]    # (repeats, ts) captured fractions
+    solver: dict[int, set[str]]        # the solvers used
+    size_time: dict[int, float]        # seconds
+
+
+def _run_models(gram: np.ndarray, shapes: np.ndarray, plan: list[tuple[int, int]],
+                rng: np.random.Generator, fractions: tuple, ts: tuple, method: str,
+                progress: bool) -> _ModelRuns:
+    """The combined spectrum of every random model of ``plan`` [(size, repeats)], in order."""
+    n = len(gram)
+    runs = _ModelRuns([], {}, {}, {}, {})
     k_hint = None
-    t = time.monotonic()
     with Progress("figure 1 models", total=sum(r for _, r in plan), enabled=progress) as bar:
         for m, reps in plan:
             ts_m = time.monotonic()
@@ -584,8 +626,8 @@ def run_figure1(corpus: Corpus | str | Path, output: str | Path,
             buffer = np.empty((m, m))
             for r in range(reps):
                 idx = np.arange(n) if m >= n else np.sort(rng.choice(n, size=m, replace=False))
-                spec = combined_spectrum(gram, training.shapes, idx, upto=upto,
-                                         min_count=min_count, method=method, k_hint=k_hint,
+                spec = combined_spectrum(gram, shapes, idx, upto=max(fractions),
+                                         min_count=max(ts), method=method, k_hint=k_hint,
                                          out=buffer)
                 c = counts_for(spec, fractions)
                 f = captured_at(spec, ts)
@@ -594,18 +636,19 @@ def run_figure1(corpus: Corpus | str | Path, output: str | Path,
                     k_hint = int(c.max()) + 8
                 c_rows.append(c)
                 f_rows.append(f)
-                solver.setdefault(m, set()).add(spec.method)
-                per_model.append([m, r, f"{spec.shape_weight:.6g}", f"{spec.total:.6g}",
-                                  *c.tolist(), *(f"{x:.6f}" for x in f)])
+                runs.solver.setdefault(m, set()).add(spec.method)
+                runs.per_model.append([m, r, f"{spec.shape_weight:.6g}", f"{spec.total:.6g}",
+                                       *c.tolist(), *(f"{x:.6f}" for x in f)])
                 bar.update()
-            counts[m] = np.array(c_rows)
-            captured[m] = np.array(f_rows)
-            size_time[m] = time.monotonic() - ts_m
+            runs.counts[m] = np.array(c_rows)
+            runs.captured[m] = np.array(f_rows)
+            runs.size_time[m] = time.monotonic() - ts_m
         del buffer
-    timings["models_s"] = time.monotonic() - t
-    del gram
+    return runs
 
-    # Tables.
+
+def _count_table(plan, fractions: tuple, counts: dict[int, np.ndarray]):
+    """(stats[m][fraction] = (mean, sd, min, max), the rows of figure1.csv)."""
     stats: dict[int, dict[float, tuple]] = {}
     rows = []
     for m, _ in plan:
@@ -615,33 +658,44 @@ def run_figure1(corpus: Corpus | str | Path, output: str | Path,
             stats[m][f] = s
             rows.append([m, _frac(f), len(counts[m]), f"{s[0]:.2f}", f"{s[1]:.2f}",
                          int(s[2]), int(s[3])])
-    csv_path = output / "figure1.csv"
-    _write_csv(csv_path, ["n_images", "variance", "repeats", "mean", "sd", "min", "max"], rows)
-    t_rows = []
+    return stats, rows
+
+
+def _captured_table(plan, ts: tuple, captured: dict[int, np.ndarray]):
+    """(t_stats[m][t] = (mean, sd, min, max), the rows of figure1_t.csv)."""
     t_stats: dict[int, dict[int, tuple]] = {}
+    rows = []
     for m, _ in plan:
         t_stats[m] = {}
         for j, tv in enumerate(ts):
             s = _summary(captured[m][:, j])
             t_stats[m][tv] = s
-            t_rows.append([m, tv, len(captured[m]), *(f"{x:.6f}" for x in s)])
-    t_path = output / "figure1_t.csv"
-    _write_csv(t_path, ["n_images", "t", "repeats", "mean_fraction", "sd_fraction",
-                        "min_fraction", "max_fraction"], t_rows)
-    models_path = output / "figure1_models.csv"
-    _write_csv(models_path, ["n_images", "repeat", "shape_weight", "combined_total",
-                             *(f"count_{_frac(f)}" for f in fractions),
-                             *(f"captured_t{tv}" for tv in ts)], per_model)
+            rows.append([m, tv, len(captured[m]), *(f"{x:.6f}" for x in s)])
+    return t_stats, rows
 
-    n_pixels = ref.n_pixels
-    png_path = plot_figure1(
-        stats, output / "figure1.png",
-        subtitle=(f"{Path(corpus.root).name}: {n} frames, {training.shapes.shape[1]} landmarks, "
-                  f"{n_pixels} pixels; {repeats} models per point, error bars \u00b12 SD"))
-    timings["total_s"] = time.monotonic() - t0
-    result = {
+
+def _write_tables(output: Path, fractions: tuple, ts: tuple, count_rows: list, t_rows: list,
+                  per_model: list) -> dict[str, Path]:
+    """The three CSV files; their paths under the result's keys csv, t_csv and models_csv."""
+    paths = {"csv": output / "figure1.csv", "t_csv": output / "figure1_t.csv",
+             "models_csv": output / "figure1_models.csv"}
+    _write_csv(paths["csv"], ["n_images", "variance", "repeats", "mean", "sd", "min", "max"],
+               count_rows)
+    _write_csv(paths["t_csv"], ["n_images", "t", "repeats", "mean_fraction", "sd_fraction",
+                                "min_fraction", "max_fraction"], t_rows)
+    _write_csv(paths["models_csv"], ["n_images", "repeat", "shape_weight", "combined_total",
+                                     *(f"count_{_frac(f)}" for f in fractions),
+                                     *(f"captured_t{tv}" for tv in ts)], per_model)
+    return paths
+
+
+def _run_record(corpus: Corpus, training, n_pixels: int, dim: int, plan, seed: int,
+                fractions: tuple, ts: tuple, runs: _ModelRuns, stats: dict,
+                timings: dict[str, float]) -> dict:
+    """The run's settings, corpus sizes, solver per size and timings (``figure1.json``)."""
+    return {
         "corpus": str(corpus.root),
-        "frames_used": n,
+        "frames_used": len(training.frames),
         "frames_skipped": training.report.frames_skipped,
         "n_landmarks": int(training.shapes.shape[1]),
         "n_pixels": int(n_pixels),
@@ -651,20 +705,10 @@ def run_figure1(corpus: Corpus | str | Path, output: str | Path,
         "seed": seed,
         "fractions": list(fractions),
         "ts": list(ts),
-        "solver": {str(m): "+".join(sorted(solver[m])) for m, _ in plan},
+        "solver": {str(m): "+".join(sorted(runs.solver[m])) for m, _ in plan},
         "eigh_limit": EIGH_LIMIT,
         "timings": {k: round(v, 2) for k, v in timings.items()},
-        "size_seconds": {str(m): round(v, 2) for m, v in size_time.items()},
+        "size_seconds": {str(m): round(v, 2) for m, v in runs.size_time.items()},
         "mean_counts": {str(m): {_pct(f): round(stats[m][f][0], 2) for f in fractions}
                         for m, _ in plan},
     }
-    json_path = output / "figure1.json"
-    json_path.write_text(json.dumps(result, indent=2) + "\n")
-    if progress:
-        print(f"wrote {csv_path}, {t_path}, {models_path}, {png_path}, {json_path} "
-              f"({n} frames, {sum(r for _, r in plan)} models, "
-              f"{timings['total_s']:.0f} s)", file=sys.stderr)
-    result.update(csv=csv_path, t_csv=t_path, models_csv=models_path, png=png_path,
-                  json=json_path, stats=stats, t_stats=t_stats)
-    return result
-

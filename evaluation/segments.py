@@ -172,16 +172,41 @@ def eval_segments(model: Model, corpus: Corpus, kbps: tuple[float, ...] = DEFAUL
     if not model.segments:
         raise ModelError("eval segments: the model has no segments; build it with --segments mam")
     corpus = held_out_corpus(model, corpus, clips) if held_out else Corpus(corpus.root, corpus.clips[:clips])
-    t = model.t_combined
-    k_total = sum(s.n_modes for s in model.segments)
+    _check_whole_model(model, whole_model)
+    n_train = max(int(model.meta.get("n_train") or 1), 1)
+    share = [s.n_open / n_train for s in model.segments]
+    need_whole_model(model, whole_model, "eval segments")
+    plans = _standin_plans(model, whole_model, kbps, fps, importance, share)
+    names = ["whole", "mam"] + (["whole_eq"] if whole_model is not None else []) + list(plans)
+    pools = {n: ErrorPool() for n in names}
+    sharp = Sharpness(rebuilt={n: 0.0 for n in names})
+    open_counts = np.zeros(len(model.segments))
+    frames = 0
+    for _clip, index, image, lm in iter_labelled_frames(corpus, progress=progress):
+        if index % frame_step:
+            continue
+        flags, rebuilt = _rebuild_every_way(model, whole_model, plans, image, lm)
+        open_counts += flags
+        _measure(pools, sharp, image, lm, rebuilt, model)
+        frames += 1
+    if frames == 0:
+        raise CorpusError(f"{corpus.root}: no frame with landmarks to evaluate")
+    results = {name: _result_row(pools[name], sharp, name, plans.get(name)) for name in names}
+    return _segments_report(model, whole_model, corpus, frames, sharp, open_counts, results)
+
+
+def _check_whole_model(model: Model, whole_model: Model | None) -> None:
+    """``--whole-model``, if given, has no segments and the MAM model's training clips."""
     if whole_model is not None:
         if whole_model.segments:
             raise ModelError("--whole-model: expected a model without segments")
         if set(whole_model.meta.get("clips", [])) != set(model.meta.get("clips", [])):
             raise ModelError("--whole-model: was not built from the same clips as the MAM model")
-    n_train = max(int(model.meta.get("n_train") or 1), 1)
-    share = [s.n_open / n_train for s in model.segments]
-    need_whole_model(model, whole_model, "eval segments")
+
+
+def _standin_plans(model: Model, whole_model: Model | None, kbps: tuple[float, ...], fps: float,
+                   importance: float, share: list[float]) -> dict[str, StandInPlan]:
+    """The stand-in quantiser's plan of each side at each rate, by name ("whole@2", "mam@2")."""
     rel = standin_segment_weights(model, importance)
     seg_var = [s.variances for s in model.segments]
     plans = {}
@@ -191,53 +216,55 @@ def eval_segments(model: Model, corpus: Corpus, kbps: tuple[float, ...] = DEFAUL
         plans[f"whole@{r:g}"] = standin_plan(wm.combined_variances, [], [], [], bits,
                                              use_segments=False)
         plans[f"mam@{r:g}"] = standin_plan(model.combined_variances, seg_var, rel, share, bits)
-    names = ["whole", "mam"] + (["whole_eq"] if whole_model is not None else []) + list(plans)
-    pools = {n: ErrorPool() for n in names}
-    sharp = Sharpness(rebuilt={n: 0.0 for n in names})
-    open_counts = np.zeros(len(model.segments))
-    frames = 0
-    for _clip, index, image, lm in iter_labelled_frames(corpus, progress=progress):
-        if index % frame_step:
-            continue
-        pose, c = project(model, image, lm)
-        flags = is_open(model, lm)
-        open_counts += flags
-        # Segment weights are always computed against the c the decoder holds (closed loop).
-        w = segment_weights(model, image, lm, pose, c, flags)
-        rebuilt = {"mam": render_with_segments(model, pose, c, w, image)}
-        if whole_model is not None:
-            pose_w, c_w = project(whole_model, image, lm)
-            rebuilt["whole_eq"] = render(whole_model, pose_w, c_w, image)
+    return plans
+
+
+def _rebuild_every_way(model: Model, whole_model: Model | None, plans: dict[str, StandInPlan],
+                       image, lm) -> tuple[np.ndarray, dict]:
+    """(the segments' open flags, the frame rebuilt each way by name) of one frame."""
+    wm = model if whole_model is None else whole_model
+    pose, c = project(model, image, lm)
+    flags = is_open(model, lm)
+    # Segment weights are always computed against the c the decoder holds (closed loop).
+    w = segment_weights(model, image, lm, pose, c, flags)
+    rebuilt = {"mam": render_with_segments(model, pose, c, w, image)}
+    if whole_model is not None:
+        pose_w, c_w = project(whole_model, image, lm)
+        rebuilt["whole_eq"] = render(whole_model, pose_w, c_w, image)
+    else:
+        pose_w, c_w = pose, c
+    if owns_pixels(model):      # the whole model's first t modes: a t-mode whole-face model
+        rebuilt["whole"] = render(whole_model, pose_w, first_components(c_w, model.t_combined), image)
+    else:
+        rebuilt["whole"] = render(model, pose, c, image)
+    for name, plan in plans.items():
+        if name.startswith("mam"):
+            cq, _ = standin_quantise(plan, c, [None] * len(w))
+            _, wq = standin_quantise(plan, c, segment_weights(model, image, lm, pose, cq, flags))
+            rebuilt[name] = render_with_segments(model, pose, cq, wq, image)
         else:
-            pose_w, c_w = pose, c
-        if owns_pixels(model):      # the whole model's first t modes: a t-mode whole-face model
-            rebuilt["whole"] = render(whole_model, pose_w, first_components(c_w, t), image)
-        else:
-            rebuilt["whole"] = render(model, pose, c, image)
-        for name, plan in plans.items():
-            if name.startswith("mam"):
-                cq, _ = standin_quantise(plan, c, [None] * len(w))
-                _, wq = standin_quantise(plan, c, segment_weights(model, image, lm, pose, cq, flags))
-                rebuilt[name] = render_with_segments(model, pose, cq, wq, image)
-            else:
-                cq, _ = standin_quantise(plan, c_w, [])
-                rebuilt[name] = render(wm, pose_w, cq, image)
-        _measure(pools, sharp, image, lm, rebuilt, model)
-        frames += 1
-    if frames == 0:
-        raise CorpusError(f"{corpus.root}: no frame with landmarks to evaluate")
-    results = {}
-    for name in names:
-        pool = pools[name]
-        row = {"psnr_db": round(pool.psnr("face"), 3), "mouth_psnr_db": round(pool.psnr("mouth"), 3),
-               "eyes_psnr_db": round(pool.psnr("eyes"), 3),
-               "mouth_sharpness_ratio": round(sharp.ratio(name), 4)}
-        if name in plans:
-            p = plans[name]
-            row["gaussian_bits_per_frame"] = round(p.bits_per_frame, 2)
-            row["c_kept"] = int((p.c_steps > 0).sum())
-            row["segment_weights_kept"] = [int((s > 0).sum()) for s in p.segment_steps]
-        results[name] = row
+            cq, _ = standin_quantise(plan, c_w, [])
+            rebuilt[name] = render(wm, pose_w, cq, image)
+    return flags, rebuilt
+
+
+def _result_row(pool: ErrorPool, sharp: Sharpness, name: str, plan: StandInPlan | None) -> dict:
+    """One configuration's figures (and, for a rate, what its stand-in plan kept)."""
+    row = {"psnr_db": round(pool.psnr("face"), 3), "mouth_psnr_db": round(pool.psnr("mouth"), 3),
+           "eyes_psnr_db": round(pool.psnr("eyes"), 3),
+           "mouth_sharpness_ratio": round(sharp.ratio(name), 4)}
+    if plan is not None:
+        row["gaussian_bits_per_frame"] = round(plan.bits_per_frame, 2)
+        row["c_kept"] = int((plan.c_steps > 0).sum())
+        row["segment_weights_kept"] = [int((s > 0).sum()) for s in plan.segment_steps]
+    return row
+
+
+def _segments_report(model: Model, whole_model: Model | None, corpus: Corpus, frames: int,
+                     sharp: Sharpness, open_counts: np.ndarray, results: dict) -> dict:
+    """The result of ``eval_segments``: the frames, the segments' use, and ``results``."""
+    t = model.t_combined
+    k_total = sum(s.n_modes for s in model.segments)
     return {
         "frames": frames,
         "clips": len(corpus.clips),

@@ -162,6 +162,22 @@ def shape_weight_of(shape: PCA, appearance: PCA) -> float:
     return float(np.sqrt(appearance.variances.sum() / shape.variances.sum()))
 
 
+@dataclass(frozen=True)
+class _BuildOptions:
+    """What ``build_model`` was asked for, as its steps and the meta read it (``sub_variance``
+    resolved). Not the plugins' parameters: the meta records those as the plugins resolve them."""
+
+    variance: float
+    count: int | None
+    sub_variance: float
+    reference: str
+    pca_method: str
+    frames: Sequence[tuple[str, int]] | None
+    segments: str
+    points: tuple[int, ...] | None
+    centre: bool
+
+
 def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None,
                 reference: str = "mean", reference_params: Mapping[str, float] | None = None,
                 sub_variance: float | None = None, pca_method: str = "auto",
@@ -190,75 +206,116 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
     centre : remove each clip's mean (aligned shape and texture) before the PCAs,
         so the modes describe variation within recordings (``centre_clips``).
     """
-    if sub_variance is None:
-        sub_variance = variance
+    options = _BuildOptions(variance=variance, count=count,
+                            sub_variance=variance if sub_variance is None else sub_variance,
+                            reference=reference, pca_method=pca_method, frames=frames,
+                            segments=segments, points=points, centre=centre)
     if centre and frames is not None:
         raise ModelError("centre: a clip's mean needs its whole recording, not a few labelled frames")
     training = collect_shapes(corpus, progress, only=frames, points=points)
     used = [c for c in corpus.clips if c.name in {name for name, _ in training.frames}]
-    mean, aligned, _ = generalised_procrustes(training.shapes)
+    mean, aligned = _aligned_shapes(training, centre)
     n, p, _ = aligned.shape
+    shape_pca = pca(aligned.reshape(n, 2 * p), options.sub_variance, method="exact")
+    ref, params = make_reference(mean, reference, reference_params, reference_area(training.shapes))
+    specs, seg_params = resolve_specs(segments, segment_params, p)
+    plans = plan_segments(specs, aligned, mean, ref.points)
+    app_pca, b_a = _appearance_model(corpus, ref, training, specs, aligned, options, progress)
+    b_s = (aligned.reshape(n, 2 * p) - shape_pca.mean) @ shape_pca.components
+    w_s = shape_weight_of(shape_pca, app_pca)
+    q, q_var, q_total = combined_pca(b_s, b_a, w_s, variance, count)
+    meta = _model_meta(corpus, training, used, options, params, seg_params,
+                       shape_pca, app_pca, q_var, q_total)
+    model = _assemble_model(shape_pca, app_pca, ref, w_s, q, q_var, meta, training, used)
+    if plans:
+        c_all = np.concatenate([w_s * b_s, b_a], axis=1) @ q
+        model = _with_segment_models(model, corpus, plans, training, c_all, pca_method, progress)
+    return model, training.report
+
+
+def reference_area(shapes: np.ndarray) -> float:
+    """The mean convex-hull area of ``shapes`` (n, p, 2), the area the reference is scaled to;
+    taken with a stride of n // 500, so never over 1,000 hulls."""
+    return float(np.mean([hull_area(s) for s in shapes[:: max(1, len(shapes) // 500)]]))
+
+
+def _aligned_shapes(training: TrainingShapes, centre: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(Procrustes mean, aligned shapes (n, p, 2)), each clip's mean removed if ``centre``."""
+    mean, aligned, _ = generalised_procrustes(training.shapes)
     if centre:
+        n, p, _ = aligned.shape
         flat = aligned.reshape(n, 2 * p)
         centre_clips(flat, training.frames)
         aligned = flat.reshape(n, p, 2)
-    shape_pca = pca(aligned.reshape(n, 2 * p), sub_variance, method="exact")
-    area = float(np.mean([hull_area(s) for s in training.shapes[:: max(1, n // 500)]]))
-    ref, params = make_reference(mean, reference, reference_params, area)
-    specs, seg_params = resolve_specs(segments, segment_params, p)
-    plans = plan_segments(specs, aligned, mean, ref.points)
+    return mean, aligned
+
+
+def _appearance_model(corpus: Corpus, ref: ReferenceFrame, training: TrainingShapes, specs,
+                      aligned: np.ndarray, options: _BuildOptions,
+                      progress: bool) -> tuple[PCA, np.ndarray]:
+    """Pass 2 and the appearance PCA: (the PCA, b_a (n, t_a) float64 of every training frame)."""
     owned = owned_pixel_weights(specs, ref, aligned)
-    data = sample_appearance(corpus, ref, training, progress, points)
+    data = sample_appearance(corpus, ref, training, progress, options.points)
     # Pixels that segments own in every frame are theirs to code: c leaves them alone.
     release_owned_pixels(data, owned)
-    if centre:
+    if options.centre:
         centre_clips(data, training.frames)
-    app_pca = pca(data, sub_variance, method=pca_method,
+    app_pca = pca(data, options.sub_variance, method=options.pca_method,
                   label="appearance PCA" if progress else None)
     # b_a in blocks, to avoid a second (n, 3N) temporary
+    n = len(data)
     b_a = np.empty((n, app_pca.components.shape[1]), dtype=np.float64)
     mean32 = app_pca.mean.astype(np.float32)
     for start in range(0, n, 2048):
         block = data[start:start + 2048] - mean32
         b_a[start:start + 2048] = block @ app_pca.components
-    del data
-    b_s = (aligned.reshape(n, 2 * p) - shape_pca.mean) @ shape_pca.components
-    w_s = shape_weight_of(shape_pca, app_pca)
-    q, q_var, q_total = combined_pca(b_s, b_a, w_s, variance, count)
+    return app_pca, b_a
+
+
+def _model_meta(corpus: Corpus, training: TrainingShapes, used, options: _BuildOptions,
+                reference_params: dict[str, float], segment_params, shape_pca: PCA, app_pca: PCA,
+                q_var: np.ndarray, q_total: float) -> dict:
+    """The model file's meta: how the model was built and from what."""
     meta = {
         "format": "facecast-model",
-        "n_train": n,
+        "n_train": len(training.frames),
         "frames_skipped": training.report.frames_skipped,
         "clips": [c.name for c in used],
-        "labelled_frames": None if frames is None else len(training.frames),
+        "labelled_frames": None if options.frames is None else len(training.frames),
         "corpus": str(corpus.root),
-        "variance": float(variance),
-        "count": count,
-        "sub_variance": float(sub_variance),
-        "reference": {"name": reference, "params": params},
+        "variance": float(options.variance),
+        "count": options.count,
+        "sub_variance": float(options.sub_variance),
+        "reference": {"name": options.reference, "params": reference_params},
         "shape_variance_total": float(shape_pca.total_variance),
         "appearance_variance_total": float(app_pca.total_variance),
         "combined_variance_total": q_total,
         "combined_explained": float(q_var.sum() / q_total),
-        "pca_method": pca_method,
-        "segments": segments,
+        "pca_method": options.pca_method,
+        "segments": options.segments,
     }
-    if points is not None:
-        meta["points"] = [int(i) for i in points]
-    if centre:
+    if options.points is not None:
+        meta["points"] = [int(i) for i in options.points]
+    if options.centre:
         meta["centred_clips"] = True
-    if segments != "whole" or seg_params:
-        meta["segment_params"] = seg_params
+    if options.segments != "whole" or segment_params:
+        meta["segment_params"] = segment_params
+    return meta
+
+
+def _assemble_model(shape_pca: PCA, app_pca: PCA, ref: ReferenceFrame, w_s: float, q: np.ndarray,
+                    q_var: np.ndarray, meta: dict, training: TrainingShapes, used) -> Model:
+    """The whole-face model, with every training frame's pose and (clip, frame)."""
     # The model's mean is the mean of the aligned shapes (so b_s = 0 is the mean
     # shape); new shapes are aligned to its unit-norm version, the Procrustes mean,
     # exactly as the training shapes were (Model.alignment_target).
-    mean_shape = shape_pca.mean.reshape(p, 2)
+    mean_shape = shape_pca.mean.reshape(-1, 2)
     # Every training frame's pose, by the same convention as model.shape_params.
     poses = np.stack([invert_pose(q_) for q_ in
                       align_similarity_batch(training.shapes, normalise_shape(mean_shape))])
     clip_index = {c.name: i for i, c in enumerate(used)}
     frame_refs = np.array([(clip_index[c], i) for c, i in training.frames], dtype=np.int32)
-    model = Model(
+    return Model(
         mean_shape=mean_shape,
         shape_modes=shape_pca.components,
         shape_variances=shape_pca.variances,
@@ -273,15 +330,16 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
         training_poses=poses,
         training_frames=frame_refs,
     )
-    if plans:
-        # Pass 3, over the frames where a segment is open: each segment sampled where
-        # the decoder draws it, from the frame's own c (codec/segments.py).
-        c_all = np.concatenate([w_s * b_s, b_a], axis=1) @ q
-        wanted = sorted(set(np.concatenate([pl.open_rows for pl in plans]).tolist()))
-        row_of = {f: i for i, f in enumerate(training.frames)}
-        frames_iter = ((row_of[(clip, index)], image) for clip, index, image, _lm in
-                       iter_labelled_frames(corpus, progress=progress,
-                                            frames=[training.frames[i] for i in wanted]))
-        sample_segments(model, plans, frames_iter, poses, c_all)
-        model = dataclasses.replace(model, segments=finish_segments(plans, pca_method))
-    return model, training.report
+
+
+def _with_segment_models(model: Model, corpus: Corpus, plans, training: TrainingShapes,
+                         c_all: np.ndarray, pca_method: str, progress: bool) -> Model:
+    """Pass 3, over the frames where a segment is open: each segment sampled where
+    the decoder draws it, from the frame's own c (codec/segments.py), and its PCA."""
+    wanted = sorted(set(np.concatenate([pl.open_rows for pl in plans]).tolist()))
+    row_of = {f: i for i, f in enumerate(training.frames)}
+    frames_iter = ((row_of[(clip, index)], image) for clip, index, image, _lm in
+                   iter_labelled_frames(corpus, progress=progress,
+                                        frames=[training.frames[i] for i in wanted]))
+    sample_segments(model, plans, frames_iter, model.training_poses, c_all)
+    return dataclasses.replace(model, segments=finish_segments(plans, pca_method))

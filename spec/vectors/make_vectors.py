@@ -104,6 +104,10 @@ def crafted_intra_packet(tables, q: int, first_values: list[int], pts: int = 0) 
     return enc.finish()
 
 
+# The predicted packet at pts 4 changes q (in both streams).
+Q_SCHEDULE = {4: 2}
+
+
 def main() -> int:
     key, pose, c = synthetic_model_and_params()
     # Frames 0..23 with frame 9 missing (a pts gap inside a run of predicted packets).
@@ -111,10 +115,26 @@ def main() -> int:
     seq = Sequence(pose[keep], c[keep], np.array(keep))
     settings = plan_stream(key.model, 6.0, 25, sample=[seq], intra_seconds=0.24,
                            frames_per_packet=4, hold_rate=False)
-    q_schedule = {4: 2}                    # the predicted packet at pts 4 changes q
-    encoder, packets = encode_all(settings, seq.frames(), q_schedule)
+    encoder, packets = encode_all(settings, seq.frames(), Q_SCHEDULE)
     header = settings.header.to_bytes()
     decoder = Decoder(header, key)
+    expected = _expected_packets(decoder, packets, encoder)
+    assert any(not p.intra for p in packets) and any(p.intra for p in packets)
+    _write_stream(header, packets, settings, key, expected)
+    cases = _rejected_cases(_invalid_inputs(header, packets, settings, decoder.tables, key),
+                            header, packets, key)
+    cases += _rejected_stream_files(_invalid_stream_files(header, settings, packets))
+    (HERE / "invalid.json").write_text(json.dumps(cases, indent=1) + "\n")
+    _write_segment_stream(settings, seq, keep, key)
+    print(f"wrote {len(packets)} packets ({sum(len(p.data) for p in packets)} bytes), "
+          f"{len(cases)} invalid cases, header {len(header)} bytes, n_c {settings.header.n_c}",
+          file=sys.stderr)
+    return 0
+
+
+def _expected_packets(decoder: Decoder, packets, encoder) -> list[dict]:
+    """What the reference decoder gives for each packet, checked against the encoder's own
+    reconstructions."""
     expected = []
     for k, p in enumerate(packets):
         frames = decoder.decode(p.data)
@@ -122,8 +142,11 @@ def main() -> int:
             assert np.array_equal(np.concatenate([f.pose, f.c]), encoder.reconstructions[f.pts])
         expected.append({"file": f"packet-{k:03d}.bin", "seq": p.seq, "intra": p.intra,
                          "frames": frames_dict(frames)})
-    assert any(not p.intra for p in packets) and any(p.intra for p in packets)
+    return expected
 
+
+def _write_stream(header: bytes, packets, settings, key, expected: list[dict]) -> None:
+    """header.bin, packet-*.bin, stream.fcs, model.json and expected.json."""
     for old in HERE.glob("packet-*.bin"):
         old.unlink()
     (HERE / "header.bin").write_bytes(header)
@@ -144,7 +167,10 @@ def main() -> int:
                           "rho_codes": list(settings.header.rho_codes)},
         "packets": expected}, indent=1) + "\n")
 
-    tables = decoder.tables
+
+def _invalid_inputs(header: bytes, packets, settings, tables, key) -> list[tuple]:
+    """(what, name, bytes, packets to decode first, field the error names, own header or None)
+    of each header and packet a decoder must reject."""
     n = 4 + settings.header.n_c
     first_p = next(k for k, p in enumerate(packets) if not p.intra)
     invalid = [
@@ -178,15 +204,14 @@ def main() -> int:
     big = header_with(header_with(header, 28, b"\xff"), 40, bytes([0xF0 | (header[40] & 15)]))
     big_tables = Decoder(big, key).tables
     past = crafted_intra_packet(big_tables, 0, [1 << 26] + [0] * (n - 1))
-    stream = stream_bytes(settings.header, packets)
-    files = [
-        ("stream", "a packet cut short", stream[:-1], "truncated"),
-        ("stream", "zero length", stream[:len(header)] + b"\x00", "length 0"),
-        ("stream", "length of four bytes", stream[:len(header)] + b"\xff\xff\xff\x7f", "longer than 3 bytes"),
-    ]
+    return [case + (None,) for case in invalid] + [("packet", "a value past 2**40", past, [], "pose.a", big)]
+
+
+def _rejected_cases(inputs: list[tuple], header: bytes, packets, key) -> list[dict]:
+    """The cases of invalid.json for ``inputs``, each checked: the reference decoder rejects
+    it with an error naming its field."""
     cases = []
-    every = [case + (None,) for case in invalid] + [("packet", "a value past 2**40", past, [], "pose.a", big)]
-    for what, name, data, before, field, own_header in every:
+    for what, name, data, before, field, own_header in inputs:
         try:
             if what == "header":
                 Decoder(StreamHeader.from_bytes(data), key)
@@ -205,6 +230,22 @@ def main() -> int:
         if own_header:
             case["header_hex"] = own_header.hex()
         cases.append(case)
+    return cases
+
+
+def _invalid_stream_files(header: bytes, settings, packets) -> list[tuple]:
+    """(what, name, bytes, field the error names) of each stream file a reader must reject."""
+    stream = stream_bytes(settings.header, packets)
+    return [
+        ("stream", "a packet cut short", stream[:-1], "truncated"),
+        ("stream", "zero length", stream[:len(header)] + b"\x00", "length 0"),
+        ("stream", "length of four bytes", stream[:len(header)] + b"\xff\xff\xff\x7f", "longer than 3 bytes"),
+    ]
+
+
+def _rejected_stream_files(files: list[tuple]) -> list[dict]:
+    """The cases of invalid.json for stream ``files``, each checked against split_stream."""
+    cases = []
     for what, name, data, field in files:
         try:
             split_stream(data)
@@ -214,9 +255,12 @@ def main() -> int:
             raise SystemExit(f"vector {name!r} was accepted")
         cases.append({"what": what, "name": name, "hex": data.hex(), "decode_first": [],
                       "error_names": field})
-    (HERE / "invalid.json").write_text(json.dumps(cases, indent=1) + "\n")
+    return cases
 
-    # The segment stream: the same frames, plus weights of two segments.
+
+def _write_segment_stream(settings, seq: Sequence, keep: list[int], key) -> None:
+    """stream-segments.fcs and expected-segments.json: the same frames, plus weights of two
+    segments."""
     seg_header = dataclasses.replace(settings.header, segments=(
         SegmentCoding(step_code=120, rho_codes=(3, 2, 1)), SegmentCoding(step_code=112, rho_codes=(0, 3))))
     seg_key = SimpleNamespace(model_id=key.model_id, combined_variances=key.combined_variances,
@@ -226,7 +270,7 @@ def main() -> int:
     weights = segment_weights(len(keep))
     seg_frames = frames_of(seq.pose, seq.c, segments=weights)
     seg_frames = [dataclasses.replace(f, pts=int(p)) for f, p in zip(seg_frames, keep)]
-    seg_encoder, seg_packets = encode_all(seg_settings, seg_frames, q_schedule)
+    seg_encoder, seg_packets = encode_all(seg_settings, seg_frames, Q_SCHEDULE)
     seg_decoder = Decoder(seg_header.to_bytes(), seg_key)
     seg_expected = []
     for k, p in enumerate(seg_packets):
@@ -243,10 +287,6 @@ def main() -> int:
         "segment_variances": [list(v) for v in SEGMENT_VARIANCES],
         "note": "the model of model.json plus two made-up segments with these weight variances",
         "packets": seg_expected}, indent=1) + "\n")
-    print(f"wrote {len(packets)} packets ({sum(len(p.data) for p in packets)} bytes), "
-          f"{len(cases)} invalid cases, header {len(header)} bytes, n_c {settings.header.n_c}",
-          file=sys.stderr)
-    return 0
 
 
 if __name__ == "__main__":
