@@ -73,3 +73,29 @@ def model(build):
 def fresh_registry() -> Registry:
     """An empty reference-shape registry on a group no installed package uses."""
     return Registry("reference shape", ReferenceShape, "facecast.tests.reference_shapes")
+
+
+@pytest.fixture(scope="module")
+def perceptual_study(tmp_path_factory, full_model, synthetic_root):
+    """A perceptual study (tests t1, t2, one clip, three levels) served on 127.0.0.1:
+    (study, port), one per test module."""
+    from facecast.corpus.reader import open_corpus
+    from facecast.perceptual import store
+    from facecast.perceptual.media import prepare_media
+    from facecast.perceptual.movies import parse_tests
+    from facecast.perceptual.server import Study, serve_in_thread
+
+    folder = tmp_path_factory.mktemp("perceptual-study")
+    specs = parse_tests(["t1", "t2"], full_model)
+    db = folder / "answers.sqlite"
+    conn = store.connect(db)
+    store.init_study(conn, [{"key": s.key, "label": s.label(full_model), "kind": s.kind,
+                             "value": s.value} for s in specs], {"model_id": full_model.model_id})
+    conn.close()
+    catalogue = prepare_media(full_model, open_corpus(synthetic_root), specs, ["gaussian_blur"],
+                              folder / "media", n_clips=1, n_levels=3, max_frames=4, progress=False)
+    study = Study(db, folder / "media", catalogue, ["gaussian_blur"], repetitions=3)
+    server, _ = serve_in_thread(study, 0)
+    yield study, server.server_port
+    server.shutdown()
+    server.server_close()

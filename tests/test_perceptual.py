@@ -18,13 +18,13 @@ from facecast.cli.main import main
 from facecast.model.build import build_model
 from facecast.perceptual import store
 from facecast.perceptual.measures import MEASURES, Masks, as_score, distances, ssim_map
-from facecast.perceptual.media import prepare_media, write_strip
+from facecast.perceptual.media import write_strip
 from facecast.perceptual.movies import (MovieSpec, PerceptualError, codec_params, degraded,
                                         load_view, make_test_movie, parse_tests, project_view,
                                         variance_share)
 from facecast.perceptual.objective import match_level
 from facecast.perceptual.report import run_report
-from facecast.perceptual.server import Study, make_server, serve_in_thread
+from facecast.perceptual.server import make_server
 
 
 # ---------------------------------------------------------------- measures
@@ -180,23 +180,9 @@ def test_a_database_of_another_study_is_refused(tmp_path):
 # ---------------------------------------------------------------- server
 
 @pytest.fixture(scope="module")
-def served(tmp_path_factory, full_model, synthetic_root):
-    from facecast.corpus.reader import open_corpus
-
-    root = tmp_path_factory.mktemp("perceptual-api")
-    specs = parse_tests(["t1", "t2"], full_model)
-    db = root / "answers.sqlite"
-    conn = store.connect(db)
-    store.init_study(conn, [{"key": s.key, "label": s.label(full_model), "kind": s.kind,
-                             "value": s.value} for s in specs], {"model_id": full_model.model_id})
-    conn.close()
-    catalogue = prepare_media(full_model, open_corpus(synthetic_root), specs, ["gaussian_blur"],
-                              root / "media", n_clips=1, n_levels=3, max_frames=4, progress=False)
-    study = Study(db, root / "media", catalogue, ["gaussian_blur"], repetitions=3)
-    server, _ = serve_in_thread(study, 0)
-    yield study, f"http://127.0.0.1:{server.server_port}"
-    server.shutdown()
-    server.server_close()
+def served(perceptual_study):
+    study, port = perceptual_study
+    return study, f"http://127.0.0.1:{port}"
 
 
 def _call(url, body=None, raw=None):

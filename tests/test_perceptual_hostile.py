@@ -21,35 +21,16 @@ import urllib.request
 
 import pytest
 from facecast.perceptual import server as server_module
-from facecast.perceptual import store
-from facecast.perceptual.media import prepare_media
-from facecast.perceptual.movies import parse_tests
-from facecast.perceptual.server import Study, serve_in_thread
+from facecast.perceptual.server import serve_in_thread
 
-# getattr: the tests also run (and fail) against the server before these limits existed
-REQUEST_TIMEOUT = getattr(server_module, "REQUEST_TIMEOUT", 10.0)
-MAX_BODY_BYTES = getattr(server_module, "MAX_BODY_BYTES", 4096)
+REQUEST_TIMEOUT = server_module.REQUEST_TIMEOUT
+MAX_BODY_BYTES = server_module.MAX_BODY_BYTES
 
 
 @pytest.fixture(scope="module")
-def served(tmp_path_factory, full_model, synthetic_root):
+def served(perceptual_study):
     """The same study as test_perceptual.py's: tests t1, t2, one clip, three levels."""
-    from facecast.corpus.reader import open_corpus
-
-    root = tmp_path_factory.mktemp("perceptual-hostile")
-    specs = parse_tests(["t1", "t2"], full_model)
-    db = root / "answers.sqlite"
-    conn = store.connect(db)
-    store.init_study(conn, [{"key": s.key, "label": s.label(full_model), "kind": s.kind,
-                             "value": s.value} for s in specs], {"model_id": full_model.model_id})
-    conn.close()
-    catalogue = prepare_media(full_model, open_corpus(synthetic_root), specs, ["gaussian_blur"],
-                              root / "media", n_clips=1, n_levels=3, max_frames=4, progress=False)
-    study = Study(db, root / "media", catalogue, ["gaussian_blur"], repetitions=3)
-    server, _ = serve_in_thread(study, 0)
-    yield study, server.server_port
-    server.shutdown()
-    server.server_close()
+    return perceptual_study
 
 
 # ---------------------------------------------------------------- clients
