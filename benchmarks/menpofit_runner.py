@@ -21,7 +21,7 @@ import av
 import cv2
 import numpy as np
 
-# The same constants as facecast/track/detect.py (kept in step by hand: this side
+# The same constants as track/detect.py (kept in step by hand: this side
 # cannot import facecast).
 BOX_OFFSET = (0.007, 0.127)
 BOX_SCALE = 2.50

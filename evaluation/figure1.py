@@ -7,7 +7,7 @@ mean and +-2 SD.
 
 Definition
 ----------
-A *model of m images* is the combined model as ``codec/build.py`` builds it from
+A *model of m images* is the combined model as ``model/build.py`` builds it from
 those m frames, except that the shape and the appearance sub-models keep ALL
 their modes (so the combined PCA sees all the variance):
 

@@ -335,7 +335,7 @@ def _assemble_model(shape_pca: PCA, app_pca: PCA, ref: ReferenceFrame, w_s: floa
 def _with_segment_models(model: Model, corpus: Corpus, plans, training: TrainingShapes,
                          c_all: np.ndarray, pca_method: str, progress: bool) -> Model:
     """Pass 3, over the frames where a segment is open: each segment sampled where
-    the decoder draws it, from the frame's own c (codec/segments.py), and its PCA."""
+    the decoder draws it, from the frame's own c (model/segments.py), and its PCA."""
     wanted = sorted(set(np.concatenate([pl.open_rows for pl in plans]).tolist()))
     row_of = {f: i for i, f in enumerate(training.frames)}
     frames_iter = ((row_of[(clip, index)], image) for clip, index, image, _lm in

@@ -62,7 +62,7 @@ class Model:
     # decoder needs neither.
     training_poses: np.ndarray | None = None
     training_frames: np.ndarray | None = None
-    # Segment appearance models (codec/segments.py: Segment), in model order; empty for
+    # Segment appearance models (model/segments.py: Segment), in model order; empty for
     # the conventional "whole" model. render() ignores them; segments.render_with_segments
     # draws them over it.
     segments: tuple[Any, ...] = ()

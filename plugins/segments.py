@@ -3,7 +3,7 @@
 A multi-segment appearance model (MAM) codes a frame as ``d = {c, b_a^i}``: the
 whole-face combined weights ``c`` plus, for each segment that is *open* in that
 frame, the weights ``b_a^i`` of the segment's own appearance model. A segment
-plugin only *declares* its segments; ``codec/segments.py`` builds, projects and
+plugin only *declares* its segments; ``model/segments.py`` builds, projects and
 renders them from the declaration, and the model file stores everything the
 declaration decided (the mesh, the openness rule, the blend), so a decoder never
 needs the plugin's code: a model file is data, never executable.

@@ -1,4 +1,4 @@
-"""Phone alignment (facecast/speech/hmm.py, align.py, audio.py, textgrid.py, lipcheck.py)."""
+"""Phone alignment (speech/hmm.py, align.py, audio.py, textgrid.py, lipcheck.py)."""
 
 from __future__ import annotations
 

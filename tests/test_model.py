@@ -1,4 +1,4 @@
-"""The combined model (codec/model.py, build.py, modelio.py) on the synthetic talker, and on GRID."""
+"""The combined model (model/combined.py, build.py, modelio.py) on the synthetic talker, and on GRID."""
 
 from __future__ import annotations
 

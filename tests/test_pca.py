@@ -1,4 +1,4 @@
-"""PCA by three routes (codec/pca.py): agreement on a known spectrum, mode selection, errors."""
+"""PCA by three routes (model/pca.py): agreement on a known spectrum, mode selection, errors."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Triphone concatenation (facecast/speech/synth.py): resampling, windows, selection, reproduction."""
+"""Triphone concatenation (speech/synth.py): resampling, windows, selection, reproduction."""
 
 from __future__ import annotations
 

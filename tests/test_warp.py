@@ -1,4 +1,4 @@
-"""Piecewise-affine warps (codec/warp.py) on synthetic talker shapes with known answers."""
+"""Piecewise-affine warps (model/warp.py) on synthetic talker shapes with known answers."""
 
 from __future__ import annotations
 
