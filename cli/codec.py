@@ -86,28 +86,68 @@ def cmd_encode(args) -> int:
 # ---------------------------------------------------------------- decode
 
 
+# The limits of ``facecast decode`` (spec/model.md, "Limits"): a hostile stream file can
+# make it do no more than these allow, and its summary counts each time one held. (The
+# stream file itself: a regular file of at most bitstream.MAX_STREAM_FILE_BYTES.)
+MAX_GAP_SECONDS = 10.0      # a pts gap up to this long is filled by holding the last frame;
+                            # a longer one re-anchors the output there, writing nothing for it
+MAX_OUTPUT_FRAMES = 100_000  # frames written in all, held ones counted (67 min at 25 fps);
+                             # the stream beyond them is not decoded
+MAX_CANVAS_SIDE = 4096      # the canvas around the faces, each side, in pixels (as --size);
+                            # a frame whose face alone is larger (an absurd pose) is skipped
+
+
+def _regular_input(path, what: str) -> None:
+    """A clear one-line error naming ``path`` unless it is a regular file (not a FIFO,
+    a device such as /dev/zero, or a directory), checked without opening it."""
+    import os
+    import stat
+
+    from facecast.files import file_kind
+    try:
+        st = os.stat(path)
+    except OSError as exc:
+        raise ParamFileError(f"{path}: cannot read the {what}: {exc.strerror or exc}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ParamFileError(f"{path}: the {what} must be a regular file, not {file_kind(st)}")
+
+
 def _background(spec: str, size: tuple[int, int] | None) -> np.ndarray | None:
     if spec == "grey":
         return None if size is None else np.full((size[1], size[0], 3), 128, np.uint8)
     import cv2
+    _regular_input(spec, "background image")
     image = cv2.imread(spec, cv2.IMREAD_COLOR)
     if image is None:
         raise ParamFileError(f"{spec}: cannot read the background image")
+    if size is None and max(image.shape[:2]) > MAX_CANVAS_SIDE:
+        raise ParamFileError(f"{spec}: the background image is {image.shape[1]}x{image.shape[0]}, "
+                             f"larger than the canvas limit (MAX_CANVAS_SIDE = {MAX_CANVAS_SIDE}); "
+                             "give --size")
     image = np.ascontiguousarray(image[:, :, ::-1])
     if size is not None:
         image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
     return image
 
 
-def decode_stream(model, path) -> tuple[object, list, list[str]]:
-    """(header, decoded frames in pts order, messages of rejected packets) of a stream file."""
+def decode_stream(model, path, max_frames: int | None = None,
+                  stats: dict | None = None) -> tuple[object, list, list[str]]:
+    """(header, decoded frames in pts order, messages of rejected packets) of a stream file;
+    with ``max_frames``, decoding stops once that many frames are decoded (the number of
+    packets left is ``stats["packets_not_decoded"]``)."""
     from facecast.codec.bitstream import Decoder, read_stream
     from facecast.errors import BitstreamError
 
     header, packets = read_stream(path)
     decoder = Decoder(header, model)
     frames, problems = [], []
+    if stats is not None:
+        stats["packets_not_decoded"] = 0
     for k, data in enumerate(packets):
+        if max_frames is not None and len(frames) >= max_frames:
+            if stats is not None:
+                stats["packets_not_decoded"] = len(packets) - k
+            break
         try:
             frames += decoder.decode(data)
         except BitstreamError as exc:
@@ -115,37 +155,93 @@ def decode_stream(model, path) -> tuple[object, list, list[str]]:
     return header, frames, problems
 
 
+def _face_box(renderer, model, frame) -> tuple[np.ndarray, np.ndarray] | None:
+    """(lo, hi) of a frame's landmarks, or None if its face is absurd: not finite, or
+    larger than the largest canvas."""
+    c = np.concatenate([frame.c, np.zeros(model.t_combined - len(frame.c))])
+    with np.errstate(all="ignore"):
+        lm = renderer.landmarks(frame.pose, c)
+        lo, hi = lm.min(axis=0), lm.max(axis=0)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))
+            and np.all(hi - lo <= MAX_CANVAS_SIDE) and np.all(np.abs(lo) < 2.0**52)):
+        return None
+    return lo, hi
+
+
 def cmd_decode(args) -> int:
     from facecast.model.modelio import load_model
     from facecast.player.mp4 import write_mp4
 
+    for path, what in ((args.model, "model file"), (args.stream, "stream file")):
+        _regular_input(path, what)
     model = load_model(args.model)
-    header, frames, problems = decode_stream(model, args.stream)
+    decoding = {}
+    header, frames, problems = decode_stream(model, args.stream, MAX_OUTPUT_FRAMES, decoding)
     for p in problems:
         print(f"facecast: warning: {args.stream}: {p}", file=sys.stderr)
+    if decoding["packets_not_decoded"]:
+        print(f"facecast: warning: {args.stream}: {decoding['packets_not_decoded']} packets not "
+              f"decoded: the output is at its limit of {MAX_OUTPUT_FRAMES:,} frames "
+              "(MAX_OUTPUT_FRAMES)", file=sys.stderr)
     if not frames:
         raise ParamFileError(f"{args.stream}: no frame could be decoded")
     renderer = model.renderer
-    lms = [renderer.landmarks(f.pose, np.concatenate([f.c, np.zeros(model.t_combined - len(f.c))]))
-           for f in frames]
+    boxes = [_face_box(renderer, model, f) for f in frames]
+    good = [b for b in boxes if b is not None]
+    counts = {"poses_skipped": len(boxes) - len(good), "gaps_reanchored": 0, "frames_not_held": 0,
+              "canvas_clamped": False, "frames_beyond_limit": 0,
+              "packets_not_decoded": decoding["packets_not_decoded"]}
     background = _background(args.background, args.size)
     shift = np.zeros(2)
     if background is None:
-        # No size given: a canvas around every decoded face, 16 px of margin.
-        allpts = np.concatenate(lms)
-        lo, hi = np.floor(allpts.min(axis=0)) - 16, np.ceil(allpts.max(axis=0)) + 16
+        if not good:
+            raise ParamFileError(f"{args.stream}: no decoded frame has a face within the canvas "
+                                 f"limit (MAX_CANVAS_SIDE = {MAX_CANVAS_SIDE} px): absurd poses")
+        # No size given: a canvas around every decoded face, 16 px of margin, at most
+        # MAX_CANVAS_SIDE a side (centred on the median face if the faces spread wider).
+        lo = np.floor(np.min([b[0] for b in good], axis=0)) - 16
+        hi = np.ceil(np.max([b[1] for b in good], axis=0)) + 16
+        if np.any(hi - lo > MAX_CANVAS_SIDE):
+            counts["canvas_clamped"] = True
+            centre = np.median([(b[0] + b[1]) / 2 for b in good], axis=0)
+            side = np.minimum(hi - lo, MAX_CANVAS_SIDE)
+            lo = np.floor(centre - side / 2)
+            hi = lo + side
         w, h = (int(v) + (int(v) % 2) for v in (hi - lo))
+        w, h = min(w, MAX_CANVAS_SIDE), min(h, MAX_CANVAS_SIDE)
         background = np.full((h, w, 3), 128, np.uint8)
         shift = -lo
+    rate = float(header.rate)
+    max_gap = int(MAX_GAP_SECONDS * rate)
+    written = [0]
 
     def rendered():
         from facecast.model.combined import render
         segments = getattr(model, "segments", ())
         last, previous_pts = None, None
-        for f in frames:
+        for f, box in zip(frames, boxes):
+            if written[0] >= MAX_OUTPUT_FRAMES:
+                counts["frames_beyond_limit"] += 1
+                continue
             if previous_pts is not None:
-                for _ in range(f.pts - previous_pts - 1):   # hold the last frame over gaps
+                gap = f.pts - previous_pts - 1
+                if gap > max_gap:                 # re-anchor: the missing frames are not written
+                    counts["gaps_reanchored"] += 1
+                    counts["frames_not_held"] += gap
+                    gap = 0
+                for _ in range(min(gap, MAX_OUTPUT_FRAMES - written[0])):  # hold the last frame
+                    written[0] += 1
                     yield last
+                if written[0] >= MAX_OUTPUT_FRAMES:
+                    counts["frames_beyond_limit"] += 1
+                    continue
+            previous_pts = f.pts
+            if box is None:                       # an absurd pose: the last frame stands in
+                if last is None:
+                    last = background.copy()
+                written[0] += 1
+                yield last
+                continue
             pose = np.array(f.pose, dtype=np.float64)
             pose[2:] += shift
             if segments and any(w is not None for w in f.segments):
@@ -155,12 +251,22 @@ def cmd_decode(args) -> int:
                 last = render_with_segments(model, pose, c_full, weights, background)
             else:
                 last = render(model, pose, f.c, background)
-            previous_pts = f.pts
+            written[0] += 1
             yield last
 
-    n = write_mp4(args.output, rendered(), fps=float(header.rate))
-    print(f"{args.output}: {n} frames at {float(header.rate):g} fps, {len(frames)} decoded, "
-          f"{len(problems)} packets rejected", file=sys.stderr)
+    n = write_mp4(args.output, rendered(), fps=rate)
+    summary = {"output": str(args.output), "frames": n, "fps": rate, "decoded": len(frames),
+               "packets_rejected": len(problems), **counts,
+               "limits": {"MAX_GAP_SECONDS": MAX_GAP_SECONDS, "MAX_OUTPUT_FRAMES": MAX_OUTPUT_FRAMES,
+                          "MAX_CANVAS_SIDE": MAX_CANVAS_SIDE}}
+    notes = "".join(f", {v} {k.replace('_', ' ')}" for k, v in counts.items()
+                    if v and not isinstance(v, bool))
+    if counts["canvas_clamped"]:
+        notes += f", canvas clamped to {MAX_CANVAS_SIDE} px"
+    print(f"{args.output}: {n} frames at {rate:g} fps, {len(frames)} decoded, "
+          f"{len(problems)} packets rejected{notes}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(summary))
     return 0
 
 
@@ -245,6 +351,8 @@ def add_commands(subparsers) -> None:
     p.add_argument("--size", type=frame_size, default=None,
                    help="frame size WxH in the stream's coordinates (e.g. 360x288 for GRID); default: "
                         "a crop around the decoded faces, or the background image's size")
+    p.add_argument("--json", action="store_true",
+                   help="print a JSON summary: frames written, decoded, and what each limit did")
     p.set_defaults(func=cmd_decode)
 
 

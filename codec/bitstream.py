@@ -506,18 +506,16 @@ def stream_bytes(header: StreamHeader, packets) -> bytes:
 
 
 def write_stream(path: str | os.PathLike, header: StreamHeader, packets) -> int:
-    """Write a stream file (atomically); returns its size in bytes."""
+    """Write a stream file (atomically: an exclusive temporary file beside it, renamed, so
+    a planted symlink is never followed); returns its size in bytes."""
+    from facecast.files import write_bytes
+
     path = Path(path)
     data = stream_bytes(header, packets)
-    tmp = path.with_name(path.name + ".part")
     try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
+        write_bytes(path, data)
     except OSError as exc:
         raise BitstreamError(f"{path}: cannot write stream: {exc.strerror or exc}") from None
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return len(data)
 
 
@@ -553,11 +551,21 @@ def split_stream(data: bytes, where: str = "stream") -> tuple[StreamHeader, list
     return header, packets
 
 
-def read_stream(path: str | os.PathLike) -> tuple[StreamHeader, list[bytes]]:
-    """(header, packets) of a stream file."""
+# The largest stream file read_stream reads (spec/model.md, "Limits"): an hour at
+# 2 kbit/s is 0.9 MB. A larger file, or one that is not a regular file (a FIFO,
+# /dev/zero, a directory), is refused before it is read.
+MAX_STREAM_FILE_BYTES = 64 << 20
+
+
+def read_stream(path: str | os.PathLike, max_bytes: int | None = None) -> tuple[StreamHeader, list[bytes]]:
+    """(header, packets) of a stream file: a regular file of at most ``max_bytes``
+    (default MAX_STREAM_FILE_BYTES)."""
+    from facecast.files import read_regular
+
     path = Path(path)
     try:
-        data = path.read_bytes()
+        data = read_regular(path, MAX_STREAM_FILE_BYTES if max_bytes is None else max_bytes,
+                            "MAX_STREAM_FILE_BYTES")
     except OSError as exc:
         raise BitstreamError(f"{path}: cannot read stream: {exc.strerror or exc}") from None
     return split_stream(data, str(path))
@@ -567,4 +575,4 @@ __all__ = ["MAGIC", "VERSION", "N_POSE", "MAX_FRAMES_PER_PACKET", "MAX_PACKET_BY
            "MAX_SEGMENTS", "FrameParams", "Packet", "SegmentCoding", "StreamHeader", "StreamTables",
            "Decoder", "segment_variances_of",
            "parse_header", "header_size", "initial_contexts", "stream_bytes", "write_stream",
-           "split_stream", "read_stream", "component_names"]
+           "split_stream", "read_stream", "component_names", "MAX_STREAM_FILE_BYTES"]

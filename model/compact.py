@@ -39,7 +39,7 @@ import os
 import numpy as np
 
 from facecast.model.combined import Model
-from facecast.model.modelfile import write_model_file
+from facecast.model.modelfile import MAX_MODEL_BYTES, write_model_file
 from facecast.model.modelio import CODEC_CONTENT_VERSION, CODEC_FORMAT
 from facecast.errors import ModelError
 
@@ -86,6 +86,12 @@ def compact_arrays(model: Model, components: int | None = None) -> tuple[dict, d
 
 
 def save_compact(model: Model, path: str | os.PathLike, components: int | None = None) -> str:
-    """Write the codec model of ``model``; returns its id."""
+    """Write the codec model of ``model``; returns its id. A codec model is for receivers, so
+    one larger than a reader accepts (``MAX_MODEL_BYTES``, spec/model.md "Limits") is refused
+    before it is written."""
     meta, arrays = compact_arrays(model, components)
+    payload = sum(-(-a.nbytes // 64) * 64 for a in arrays.values())
+    if payload > MAX_MODEL_BYTES:
+        raise ModelError(f"the codec model would be over {payload:,} bytes, more than a receiver "
+                         f"accepts (MAX_MODEL_BYTES = {MAX_MODEL_BYTES:,}): use fewer --components")
     return write_model_file(path, meta, arrays)

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import secrets
 import stat
 import struct
 from collections.abc import Mapping
@@ -24,6 +23,7 @@ import msgpack
 import numpy as np
 
 from facecast.errors import ModelFileError
+from facecast.files import atomic_write, file_kind
 
 __all__ = [
     "MAGIC",
@@ -33,6 +33,11 @@ __all__ = [
     "write_model_file",
     "read_model_file",
     "model_id_of",
+    "MAX_MODEL_BYTES",
+    "MAX_MODEL_FILE_BYTES",
+    "MAX_HEADER_BYTES",
+    "MAX_HEADER_ITEMS",
+    "MAX_HEADER_DEPTH",
 ]
 
 MAGIC = b"FCMODEL\x00"
@@ -51,6 +56,16 @@ _MAX_NDIM = 32
 _INT_MIN, _INT_MAX = -(2**63), 2**64 - 1  # what msgpack can carry
 _ENTRY_KEYS = ("dtype", "name", "nbytes", "offset", "shape")  # sorted, as written
 _HEADER_KEYS = ("arrays", "meta")  # sorted, as written
+
+# This reader's limits (spec/model.md, "Limits"): a file beyond one is refused before the
+# reader reads, decodes or allocates by it, whatever its hash says.
+MAX_MODEL_BYTES = 128 * 2**20  # a model from the network (a codec model is ~3.3 MB, a full GRID model 43 MB)
+# A model file named on the command line: the user chose it, and a 99 % model of a whole
+# talker is a few hundred MB; the header, dimension and reference limits still apply.
+MAX_MODEL_FILE_BYTES = 4 * 2**30
+MAX_HEADER_BYTES = 2**20  # hlen (a GRID model's header is ~2 KB; 1,000 clip names ~15 KB)
+MAX_HEADER_ITEMS = 100_000  # msgpack objects in the header, every map key and value counted
+MAX_HEADER_DEPTH = 64  # nesting of maps and arrays, the header map at depth 1 (meta's own rule is 32)
 
 _NP_DTYPE = {code: np.dtype(code) for code in DTYPES}
 _CODE_OF = {(dt.kind, dt.itemsize): code for code, dt in _NP_DTYPE.items()}
@@ -209,46 +224,14 @@ def write_model_file(path: str | os.PathLike, meta: Mapping[str, Any], arrays: M
         h.update(c)
     digest = h.digest()
 
-    target = os.path.abspath(os.fspath(path))
-    folder, base = os.path.split(target)
-    tmp = os.path.join(folder, f".{base}.{secrets.token_hex(8)}.tmp")
-    created = False
     try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
-        created = True
-        with os.fdopen(fd, "wb") as f:
+        with atomic_write(path, "wb", mode=0o644, durable=True, suffix=".tmp") as f:
             for c in chunks:
                 f.write(c)
             f.write(digest)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
-        created = False
-    except BaseException as e:
-        if created:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-        if isinstance(e, OSError):
-            raise ModelFileError(f"{where}: cannot write model file: {e.strerror or e}") from e
-        raise
-    _fsync_folder(folder)
+    except OSError as e:
+        raise ModelFileError(f"{where}: cannot write model file: {e.strerror or e}") from e
     return digest[:_ID_BYTES].hex()
-
-
-def _fsync_folder(folder: str) -> None:
-    # Makes the rename durable on POSIX; not possible (nor needed) everywhere.
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 # ---------------------------------------------------------------- reading
@@ -277,7 +260,85 @@ def _check_prefix(prefix: bytes, size: int, where: str) -> tuple[int, int]:
     start = _align(_PREFIX.size + hlen)
     if start + _TRAILER > size:
         raise ModelFileError(f"{where}: truncated: {size} bytes, but the payload starts at byte {start}")
+    if hlen > MAX_HEADER_BYTES:
+        raise ModelFileError(f"{where}: header length {hlen:,} bytes exceeds this reader's limit "
+                             f"(MAX_HEADER_BYTES = {MAX_HEADER_BYTES:,})")
     return hlen, start
+
+
+# msgpack type bytes -> bytes that follow, for the objects of fixed size (nil, bools,
+# numbers, fixext), and -> (width of the length field, bytes after it besides the
+# data) for those with a length (bin, str, ext).
+_FIXED_SIZE = {0xC0: 0, 0xC2: 0, 0xC3: 0, 0xCA: 4, 0xCB: 8, 0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8,
+               0xD0: 1, 0xD1: 2, 0xD2: 4, 0xD3: 8, 0xD4: 2, 0xD5: 3, 0xD6: 5, 0xD7: 9, 0xD8: 17}
+_SIZED = {0xC4: (1, 0), 0xC5: (2, 0), 0xC6: (4, 0), 0xC7: (1, 1), 0xC8: (2, 1), 0xC9: (4, 1),
+          0xD9: (1, 0), 0xDA: (2, 0), 0xDB: (4, 0)}
+_CONTAINER = {0xDC: (2, 1), 0xDD: (4, 1), 0xDE: (2, 2), 0xDF: (4, 2)}  # (count width, children per count)
+
+
+def _check_header_limits(buf: memoryview, where: str) -> None:
+    """Refuse a header holding more than MAX_HEADER_ITEMS msgpack objects, or nested
+    deeper than MAX_HEADER_DEPTH, by walking its type bytes without decoding anything.
+
+    The walk costs at most MAX_HEADER_ITEMS steps (a string or number is skipped in one),
+    whatever the header holds. Malformed bytes end the walk quietly: the msgpack decoder
+    that runs next refuses them with its own message."""
+    n = len(buf)
+    pos, items, depth = 0, 0, 0
+    remaining, stack = 1, []       # objects still to read in the open container, and above it
+    while True:
+        if remaining == 0:
+            if not stack:
+                return
+            remaining = stack.pop()
+            depth -= 1
+            continue
+        if pos >= n:
+            return
+        b = buf[pos]
+        pos += 1
+        remaining -= 1
+        items += 1
+        if items > MAX_HEADER_ITEMS:
+            raise ModelFileError(f"{where}: header holds more than {MAX_HEADER_ITEMS:,} msgpack "
+                                 f"objects: exceeds this reader's limit (MAX_HEADER_ITEMS)")
+        if b <= 0x7F or b >= 0xE0:
+            continue
+        if 0xA0 <= b <= 0xBF:
+            pos += b & 0x1F
+            continue
+        if b in _FIXED_SIZE:
+            pos += _FIXED_SIZE[b]
+            continue
+        if b in _SIZED:
+            width, extra = _SIZED[b]
+            if pos + width > n:
+                return
+            pos += width + extra + int.from_bytes(buf[pos:pos + width], "big")
+            continue
+        if b <= 0x9F:                      # fixmap 0x80-0x8f, fixarray 0x90-0x9f
+            count = (b & 0x0F) * (2 if b <= 0x8F else 1)
+        elif b in _CONTAINER:
+            width, per = _CONTAINER[b]
+            if pos + width > n:
+                return
+            count = per * int.from_bytes(buf[pos:pos + width], "big")
+            pos += width
+        else:                              # 0xc1: never used; the decoder refuses it
+            return
+        if depth + 1 > MAX_HEADER_DEPTH:  # the header map itself is depth 1
+            raise ModelFileError(f"{where}: header is not valid msgpack for this reader: nested "
+                                 f"deeper than {MAX_HEADER_DEPTH} levels, which exceeds this "
+                                 "reader's limit (MAX_HEADER_DEPTH)")
+        if count > n - pos:                # more objects than bytes left: malformed (R8)
+            return
+        if count > MAX_HEADER_ITEMS:
+            raise ModelFileError(f"{where}: header holds a container of {count:,} objects: "
+                                 f"exceeds this reader's limit (MAX_HEADER_ITEMS = {MAX_HEADER_ITEMS:,})")
+        if count:
+            stack.append(remaining)
+            remaining = count
+            depth += 1
 
 
 def _int_field(entry: dict, key: str, label: str, where: str) -> int:
@@ -362,6 +423,8 @@ def _parse(data: bytes, where: str) -> tuple[dict, dict[str, np.ndarray], str]:
     size = len(data)
     hlen, start = _check_prefix(data[: _PREFIX.size], size, where)
     view = memoryview(data)
+    _check_header_limits(view[_PREFIX.size : _PREFIX.size + hlen], where)
+    items = min(hlen, MAX_HEADER_ITEMS)
     try:
         header = msgpack.unpackb(
             view[_PREFIX.size : _PREFIX.size + hlen],
@@ -370,8 +433,8 @@ def _parse(data: bytes, where: str) -> tuple[dict, dict[str, np.ndarray], str]:
             use_list=True,
             max_str_len=hlen,
             max_bin_len=hlen,
-            max_array_len=hlen,
-            max_map_len=hlen,
+            max_array_len=items,
+            max_map_len=items,
             max_ext_len=hlen,
         )
     except Exception as e:  # msgpack raises several types (and UnicodeDecodeError); all mean the same
@@ -443,26 +506,46 @@ def _check_expect(expect: Mapping[str, tuple[Any, int | None]] | None) -> dict[s
     return out
 
 
+_O_NONBLOCK = getattr(os, "O_NONBLOCK", 0)
+
+
 def read_model_file(
-    path: str | os.PathLike, expect: Mapping[str, tuple[Any, int | None]] | None = None
+    path: str | os.PathLike, expect: Mapping[str, tuple[Any, int | None]] | None = None,
+    max_bytes: int | None = None,
 ) -> tuple[dict, dict[str, np.ndarray], str]:
     """Read and fully verify a model file; return ``(meta, arrays, model_id)``.
 
     The arrays are read-only, native-endian views of one bytes object holding the file.
     ``expect`` maps array names to ``(dtype, ndim)`` that the caller requires (``ndim``
     None for any); a missing array or a different dtype or ndim raises ModelFileError.
-    Every defect of the file raises ModelFileError, whose message names the file.
+    A file larger than ``max_bytes`` (default MAX_MODEL_FILE_BYTES) is refused before it is
+    read. Every defect of the file raises ModelFileError, whose message names the file.
     """
     where = _where(path)
     required = _check_expect(expect)
+    limit = MAX_MODEL_FILE_BYTES if max_bytes is None else max_bytes
+    limit_name = "MAX_MODEL_FILE_BYTES" if max_bytes is None else \
+        "MAX_MODEL_BYTES" if max_bytes == MAX_MODEL_BYTES else "max_bytes"
     try:
-        with open(path, "rb") as f:
-            st = os.fstat(f.fileno())
+        # Without blocking: opening a FIFO for reading would wait for a writer for ever.
+        fd = os.open(path, os.O_RDONLY | _O_NONBLOCK | getattr(os, "O_BINARY", 0))
+        try:
+            st = os.fstat(fd)
             if not stat.S_ISREG(st.st_mode):
-                raise ModelFileError(f"{where}: not a regular file")
+                raise ModelFileError(f"{where}: not a regular file ({file_kind(st)})")
+            if _O_NONBLOCK:
+                os.set_blocking(fd, True)
+            f = os.fdopen(fd, "rb")
+        except BaseException:
+            os.close(fd)
+            raise
+        with f:
             size = st.st_size
             # Look at the first bytes before reading a file that may not be ours at all.
             _check_prefix(f.read(_PREFIX.size), size, where)
+            if size > limit:
+                raise ModelFileError(f"{where}: model file is {size:,} bytes, which exceeds this "
+                                     f"reader's limit ({limit_name} = {limit:,})")
             f.seek(0)
             data = f.read(size)  # the file's own size, not a length read from it
             if len(data) != size or f.read(1):

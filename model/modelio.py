@@ -48,6 +48,42 @@ CODEC_ARRAYS = {
 }
 
 
+# This reader's limits on a model's dimensions (spec/model.md, "Limits"), checked after C4
+# (and for each segment, with its C7 checks) before anything is allocated by them: the
+# reference texture and its distance transform take ~25 bytes per reference pixel, the
+# renderer's folded basis 3N x t floats, a codec model's combined modes a t x t identity.
+MAX_LANDMARKS = 1024             # p (iBUG's scheme has 68); also a segment's mesh points m
+MAX_MODES = 8192                 # t_s, t_a, t and each segment's k (a full GRID model: 36, 367, 49)
+# A codec model's t: its reader expands equation (2)'s [Q_s; I], t^2 float64 (32 MiB here).
+MAX_CODEC_COMPONENTS = 2048
+MAX_REFERENCE_SIDE = 4096        # width and height of a reference image, ceil(max x or y) + 2
+MAX_REFERENCE_AREA = 2**22       # width x height of a reference image (GRID's: ~150 x 150)
+MAX_MODEL_PIXELS = 2**20         # N, the model pixels (GRID: 9,682), and each segment's N_i
+
+
+def check_limits(path, check, landmarks: int, points: np.ndarray, pixels: int, modes: dict,
+                 what: str = "") -> None:
+    """Refuse dimensions beyond this reader's limits; ``points`` is the reference shape
+    (its maximum sets the reference image's size), ``modes`` names each count of modes."""
+    at = f"{what}: " if what else ""
+
+    def limit(value, most, name, label):
+        check(value <= most, path, f"{at}{label} {value:,} exceeds this reader's limit ({name} = {most:,})")
+
+    limit(landmarks, MAX_LANDMARKS, "MAX_LANDMARKS", "landmarks")
+    top = points.max(axis=0) if len(points) else np.zeros(2)
+    if np.all(np.isfinite(top)):           # (NaN or infinity: C5 refuses it next)
+        w, h = (float(np.ceil(v)) + 2 for v in top)
+        check(w <= MAX_REFERENCE_SIDE and h <= MAX_REFERENCE_SIDE, path,
+              f"{at}reference image {w:g} x {h:g} px exceeds this reader's limit "
+              f"(MAX_REFERENCE_SIDE = {MAX_REFERENCE_SIDE:,})")
+        check(w * h <= MAX_REFERENCE_AREA, path, f"{at}reference image of {w * h:,.0f} px exceeds "
+              f"this reader's limit (MAX_REFERENCE_AREA = {MAX_REFERENCE_AREA:,})")
+    limit(pixels, MAX_MODEL_PIXELS, "MAX_MODEL_PIXELS", "model pixels")
+    for name, count in modes.items():
+        limit(count, MAX_MODES, "MAX_MODES", name)
+
+
 def save_model(model: Model, path: str | os.PathLike) -> str:
     """Write ``model`` to ``path``; returns the model id (the content hash)."""
     meta = dict(model.meta)
@@ -140,10 +176,11 @@ def reference_of(a: dict, path):
         raise ModelFileError(f"{path}: reference frame: {exc}") from None
 
 
-def load_model(path: str | os.PathLike) -> Model:
+def load_model(path: str | os.PathLike, max_bytes: int | None = None) -> Model:
     """Read any model file, a full model or a codec model (``facecast compact``), checking
-    the hash, every array's dtype and the shapes that must agree. The file is read once."""
-    meta, a, model_id = read_model_file(path)
+    the hash, every array's dtype, the shapes that must agree and this reader's limits
+    (``max_bytes`` for the file, default ``modelfile.MAX_MODEL_FILE_BYTES``). The file is read once."""
+    meta, a, model_id = read_model_file(path, max_bytes=max_bytes)
     if meta.get("format") == CODEC_FORMAT:
         return codec_model_of(meta, a, model_id, path)
     check_arrays(a, ARRAYS, str(path))
@@ -161,6 +198,8 @@ def load_model(path: str | os.PathLike) -> Model:
     q = a["combined_modes"]
     _check(q.shape[0] == ts + ta and q.shape[1] >= 1, path, "combined_modes rows != shape + appearance modes")
     _check(a["combined_variances"].shape == (q.shape[1],), path, "combined_variances length != combined modes")
+    check_limits(path, _check, p, a["reference_points"], n,
+                 {"shape modes": ts, "appearance modes": ta, "combined modes": q.shape[1]})
     check_finite(a, path, _check)
     poses, refs = check_training(a, meta, path, _check)
     segments = _load_segments(meta, a, p, path)
@@ -204,6 +243,9 @@ def codec_model_of(meta: dict, a: dict, model_id: str, path) -> Model:
     _check(basis.shape == (3 * n, t) and t >= 1 and a["appearance_mean"].shape == (3 * n,), path,
            "appearance_basis must be (3N, t) and appearance_mean (3N,)")
     _check(a["combined_variances"].shape == (t,), path, "combined_variances must be (t,)")
+    check_limits(path, _check, p, a["reference_points"], n, {"shape modes": ts})
+    _check(t <= MAX_CODEC_COMPONENTS, path, f"{t:,} combined modes exceed this reader's limit "
+           f"(MAX_CODEC_COMPONENTS = {MAX_CODEC_COMPONENTS:,})")
     check_finite(a, path, _check)
     poses, frames = check_training(a, meta, path, _check)
     ref = reference_of(a, path)
@@ -294,6 +336,7 @@ def _check_segment_arrays(a: dict, key: str, f: dict, p: int, path, where: str) 
     _check(0.01 <= importance <= 100.0, path, f"{where}: importance must be 0.01-100")
     _check(bool(np.all(pixels.max(axis=0) < np.ceil(pts.max(axis=0)) + 2)), path,
            f"{where}: pixels lie outside the segment's mesh")
+    check_limits(path, _check, m, pts, n, {"modes": modes.shape[1]}, where)
 
 
 def _load_segments(meta: dict, a: dict, p: int, path) -> tuple:

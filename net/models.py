@@ -3,27 +3,53 @@
 A receiver that lacks the model a stream names asks the model service (a
 ROUTER socket; the HEADER's info map gives its port, on the host of the
 broadcast endpoint) for the model file chunk by chunk, checks the file's
-SHA-256 trailer and that its first 16 bytes are the id the stream names, and
-only then moves it into its cache folder as ``<model_id>.fcm``. A file that
-fails the check is never written under that name.
+SHA-256 trailer and that its first 16 bytes are the id the stream names, then
+reads it as a model (every check of spec/model.md, this reader's limits
+included), and only then moves it into its cache folder as ``<model_id>.fcm``.
+A file that fails a check is never written under that name.
+
+The cache is bounded (spec/model.md, "Limits"): a model larger than
+``MAX_MODEL_BYTES`` is refused from the first reply, before more is fetched; the
+folder holds at most ``MODEL_CACHE_DISK_BYTES`` and the memory cache at most
+``MODEL_CACHE_MEMORY_BYTES``, the least recently used model evicted first; and a model
+that failed its checks is remembered by id (``MAX_BAD_MODELS`` of them), so it is not
+fetched and parsed again at every stream header: for good if its hash held (the id
+names that content, so it can never pass), else for ``BAD_MODEL_RETRY_S`` seconds.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
-import secrets
+import re
+import stat
+import threading
+import time
+from collections import OrderedDict
 from pathlib import Path
 
 import zmq
 
+from facecast.errors import ModelFileError
+from facecast.files import atomic_path, read_regular
+from facecast.model.modelfile import MAX_MODEL_BYTES
 from facecast.net import wire
 from facecast.net.sockets import MAX_REPLY_FRAME, Curve, NetError, configure
 
 __all__ = ["ModelCache", "ModelFetchError", "default_cache_dir", "verify_model_bytes",
-           "answer_request", "fetch_model", "CHUNK_BYTES"]
+           "answer_request", "fetch_model", "CHUNK_BYTES", "MAX_MODEL_BYTES",
+           "MODEL_CACHE_DISK_BYTES", "MODEL_CACHE_MEMORY_BYTES", "MAX_BAD_MODELS",
+           "BAD_MODEL_RETRY_S"]
 
 CHUNK_BYTES = 256 * 1024
+MODEL_CACHE_DISK_BYTES = 1 << 30        # the cache folder's models, in all (8 of the largest)
+MODEL_CACHE_MEMORY_BYTES = 256 << 20    # models held in memory by one cache, in all
+MAX_BAD_MODELS = 4096                   # ids remembered as refused, the oldest forgotten first
+BAD_MODEL_RETRY_S = 60.0                # a model that arrived corrupt may be fetched again after this
+STALE_PART_S = 3600.0                   # a temporary file left this long by a crashed writer is removed
+
+_ID = re.compile(r"[0-9a-f]{32}\Z")
+_CACHED = re.compile(r"[0-9a-f]{32}\.fcm\Z")
 
 
 class ModelFetchError(NetError):
@@ -39,6 +65,9 @@ def verify_model_bytes(data: bytes, model_id: str, where: str) -> None:
     """A model file's bytes must end in their own SHA-256, whose first 16 bytes are ``model_id``."""
     if len(data) < 64:
         raise ModelFetchError(f"{where}: {len(data)} bytes is no model file")
+    if len(data) > MAX_MODEL_BYTES:
+        raise ModelFetchError(f"{where}: {len(data):,} bytes exceeds this receiver's limit "
+                              f"(MAX_MODEL_BYTES = {MAX_MODEL_BYTES:,})")
     digest = hashlib.sha256(memoryview(data)[:-32]).digest()
     if digest != bytes(data[-32:]):
         raise ModelFetchError(f"{where}: content hash mismatch: the model arrived corrupt")
@@ -48,33 +77,232 @@ def verify_model_bytes(data: bytes, model_id: str, where: str) -> None:
 
 
 class ModelCache:
-    """A folder of model files named by id; every file entering it has been hash-checked."""
+    """A folder of model files named by id, and a memory cache of them, both bounded.
 
-    def __init__(self, folder: str | os.PathLike | None = None):
+    Every file entering the folder has been hash-checked and read as a model. ``read``
+    gives a model's bytes (for a model service), ``load`` the model itself (for a
+    player); both touch the model, so the least recently used one is evicted first."""
+
+    def __init__(self, folder: str | os.PathLike | None = None,
+                 disk_bytes: int = MODEL_CACHE_DISK_BYTES,
+                 memory_bytes: int = MODEL_CACHE_MEMORY_BYTES, check_contents: bool = True):
         self.folder = Path(folder) if folder is not None else default_cache_dir()
+        self.disk_bytes = disk_bytes
+        self.memory_bytes = memory_bytes
+        self.check_contents = check_contents
+        self._lock = threading.RLock()
+        self._memory: OrderedDict[tuple[str, str], tuple[object, int]] = OrderedDict()
+        self._memory_used = 0
+        self._bad: OrderedDict[str, tuple[str, float | None]] = OrderedDict()  # id -> (why, retry at)
+        self.stats = {"stored": 0, "evicted_disk": 0, "evicted_memory": 0, "refused": 0}
 
     def path(self, model_id: str) -> Path:
         return self.folder / f"{model_id}.fcm"
 
+    # ------------------------------------------------------------ refused models
+
+    def bad(self, model_id: str) -> str | None:
+        """Why ``model_id`` was refused, if it was and is still remembered; else None."""
+        with self._lock:
+            entry = self._bad.get(model_id)
+            if entry is None:
+                return None
+            why, retry_at = entry
+            if retry_at is not None and time.monotonic() >= retry_at:
+                del self._bad[model_id]
+                return None
+            return why
+
+    def mark_bad(self, model_id: str, why: str, for_good: bool = True) -> None:
+        """Remember ``model_id`` as refused (for good, or for BAD_MODEL_RETRY_S), and drop
+        it from memory and from the folder."""
+        with self._lock:
+            self._bad.pop(model_id, None)
+            self._bad[model_id] = (why, None if for_good else time.monotonic() + BAD_MODEL_RETRY_S)
+            while len(self._bad) > MAX_BAD_MODELS:
+                self._bad.popitem(last=False)
+            for kind in ("bytes", "model"):
+                self._forget((kind, model_id))
+            self.stats["refused"] += 1
+        try:
+            os.unlink(self.path(model_id))
+        except OSError:
+            pass
+
+    # ------------------------------------------------------------ the folder
+
     def has(self, model_id: str) -> bool:
-        return self.path(model_id).is_file()
+        """A model file for ``model_id`` is in the folder (a regular file, not a symlink)
+        and the id is not one refused."""
+        if self.bad(model_id) is not None:
+            return False
+        try:
+            return stat.S_ISREG(os.lstat(self.path(model_id)).st_mode)
+        except OSError:
+            return False
 
     def store(self, model_id: str, data: bytes) -> Path:
-        verify_model_bytes(data, model_id, f"model {model_id}")
+        """Check ``data`` (hash, id, and as a model), then move it into the folder as
+        ``<model_id>.fcm``; ModelFetchError, and the id remembered as bad, if a check fails."""
+        where = f"model {model_id}"
+        if not _ID.match(model_id):
+            raise ModelFetchError(f"{where}: not a model id (32 lowercase hex digits)")
+        try:
+            verify_model_bytes(data, model_id, where)
+        except ModelFetchError as exc:
+            if not self.has(model_id):      # (a copy already here that passed stays in use)
+                self.mark_bad(model_id, str(exc), for_good=False)   # another server may send it whole
+            raise
+        target = self.path(model_id)
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
-            tmp = self.folder / f".{model_id}.{secrets.token_hex(4)}.part"
-            tmp.write_bytes(data)
-            os.replace(tmp, self.path(model_id))
+            with atomic_path(target, mode=0o644) as tmp:
+                fd = os.open(tmp, os.O_WRONLY | getattr(os, "O_NOFOLLOW", 0))
+                with os.fdopen(fd, "wb") as f:
+                    f.write(data)
+                    f.flush()
+                    os.fsync(f.fileno())
+                if self.check_contents:
+                    self._check_model(tmp, model_id)
+        except ModelFetchError:
+            raise
         except OSError as exc:
             raise ModelFetchError(f"{self.folder}: cannot write the model cache: {exc}") from None
-        return self.path(model_id)
+        self.stats["stored"] += 1
+        self._remember(("bytes", model_id), bytes(data), len(data))
+        self._evict_disk(keep=target)
+        return target
+
+    def _check_model(self, file: Path, model_id: str) -> None:
+        from facecast.model.modelio import load_model
+        try:
+            load_model(file)
+        except ModelFileError as exc:
+            why = str(exc).replace(str(file), f"model {model_id}")
+            self.mark_bad(model_id, why, for_good=True)      # the hash held: it is this content
+            raise ModelFetchError(why) from None
 
     def read(self, model_id: str) -> bytes | None:
+        """The bytes of a cached model (memory first), or None if it is not cached."""
+        if self.bad(model_id) is not None:
+            return None
+        hit = self._recall(("bytes", model_id))
+        if hit is not None:
+            self._touch(model_id)
+            return hit
+        if not self.has(model_id):
+            return None
         try:
-            return self.path(model_id).read_bytes()
+            data = read_regular(self.path(model_id), MAX_MODEL_BYTES, "MAX_MODEL_BYTES")
         except OSError:
             return None
+        self._touch(model_id)
+        self._remember(("bytes", model_id), data, len(data))
+        return data
+
+    def load(self, model_id: str):
+        """The cached model ``model_id`` as a Model (memory first); None if it is not cached;
+        ModelFetchError, the file deleted and the id remembered, if it fails its checks."""
+        from facecast.model.modelio import load_model
+
+        if self.bad(model_id) is not None:
+            raise ModelFetchError(f"model {model_id}: refused before: {self.bad(model_id)}")
+        hit = self._recall(("model", model_id))
+        if hit is not None:
+            self._touch(model_id)
+            return hit
+        if not self.has(model_id):
+            return None
+        path = self.path(model_id)
+        try:
+            model = load_model(path)
+            if model.model_id != model_id:
+                raise ModelFileError(f"{path}: is model {model.model_id}, not {model_id}")
+        except ModelFileError as exc:
+            self.mark_bad(model_id, str(exc), for_good=True)
+            raise ModelFetchError(str(exc)) from None
+        self._touch(model_id)
+        self._remember(("model", model_id), model, os.path.getsize(path))
+        return model
+
+    def _touch(self, model_id: str) -> None:
+        try:
+            os.utime(self.path(model_id))       # the folder's eviction order is by mtime
+        except OSError:
+            pass
+
+    def _evict_disk(self, keep: Path | None = None) -> None:
+        """Delete the least recently used models until the folder holds at most
+        ``disk_bytes``, and temporary files left behind by crashed writers."""
+        entries, now = [], time.time()
+        try:
+            with os.scandir(self.folder) as it:
+                for e in it:
+                    try:
+                        st = e.stat(follow_symlinks=False)
+                    except OSError:
+                        continue
+                    if not stat.S_ISREG(st.st_mode):
+                        continue
+                    if e.name.startswith(".") and e.name.endswith(".part"):
+                        if now - st.st_mtime > STALE_PART_S:
+                            _unlink(e.path)
+                    elif _CACHED.match(e.name):
+                        entries.append((st.st_mtime, e.name, st.st_size))
+        except OSError:
+            return
+        used = sum(size for _, _, size in entries)
+        for _, name, size in sorted(entries):
+            if used <= self.disk_bytes:
+                break
+            if keep is not None and name == keep.name:
+                continue
+            if _unlink(os.path.join(self.folder, name)):
+                used -= size
+                self.stats["evicted_disk"] += 1
+                with self._lock:
+                    for kind in ("bytes", "model"):
+                        self._forget((kind, name[:32]))
+
+    # ------------------------------------------------------------ memory
+
+    def _recall(self, key):
+        with self._lock:
+            entry = self._memory.get(key)
+            if entry is None:
+                return None
+            self._memory.move_to_end(key)
+            return entry[0]
+
+    def _remember(self, key, value, cost: int) -> None:
+        with self._lock:
+            self._forget(key)
+            if cost > self.memory_bytes:
+                return
+            self._memory[key] = (value, cost)
+            self._memory_used += cost
+            while self._memory_used > self.memory_bytes:
+                _, (_, old) = self._memory.popitem(last=False)
+                self._memory_used -= old
+                self.stats["evicted_memory"] += 1
+
+    def _forget(self, key) -> None:
+        with self._lock:
+            entry = self._memory.pop(key, None)
+            if entry is not None:
+                self._memory_used -= entry[1]
+
+    @property
+    def memory_used(self) -> int:
+        return self._memory_used
+
+
+def _unlink(path) -> bool:
+    try:
+        os.unlink(path)
+        return True
+    except OSError:
+        return False
 
 
 def answer_request(frames: list[bytes], lookup) -> list[bytes]:
@@ -121,7 +349,13 @@ def _request(ctx: zmq.Context, endpoint: str, curve: Curve | None, req: wire.Mod
 def fetch_model(ctx: zmq.Context, endpoint: str, model_id: str, cache: ModelCache,
                 curve: Curve | None = None, timeout_s: float = 3.0, tries: int = 3,
                 progress=None) -> Path:
-    """Fetch model ``model_id`` from the model service at ``endpoint`` into ``cache``; its path."""
+    """Fetch model ``model_id`` from the model service at ``endpoint`` into ``cache``; its path.
+
+    A model the cache remembers as refused is not asked for; a model whose first reply
+    gives a size beyond ``MAX_MODEL_BYTES`` is refused before its second chunk."""
+    why = cache.bad(model_id)
+    if why is not None:
+        raise ModelFetchError(f"{endpoint}: model {model_id} was refused, not fetching it again: {why}")
     parts, offset, total = [], 0, None
     while total is None or offset < total:
         reply, chunk = _request(ctx, endpoint, curve, wire.ModelRequest(model_id, offset, CHUNK_BYTES),
@@ -132,6 +366,12 @@ def fetch_model(ctx: zmq.Context, endpoint: str, model_id: str, cache: ModelCach
             raise ModelFetchError(f"{endpoint}: the model service refused the request for {model_id}")
         if total is None:
             total = reply.total
+            if total > MAX_MODEL_BYTES:
+                why = (f"{endpoint}: model {model_id} is {total:,} bytes, which exceeds this "
+                       f"receiver's limit (MAX_MODEL_BYTES = {MAX_MODEL_BYTES:,})")
+                if not cache.has(model_id):
+                    cache.mark_bad(model_id, why, for_good=False)
+                raise ModelFetchError(why)
         if reply.total != total or reply.offset != offset or not chunk and offset < total \
                 or offset + len(chunk) > total:
             raise ModelFetchError(f"{endpoint}: model reply out of step (offset {reply.offset}, "

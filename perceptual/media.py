@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import cv2
@@ -24,6 +23,7 @@ import numpy as np
 
 from facecast.model.combined import Model
 from facecast.corpus.reader import Corpus
+from facecast.files import write_bytes, write_text
 from facecast.perceptual.movies import (MovieSpec, PerceptualError, degraded, held_out_clips,
                                         load_view, make_test_movie, project_view)
 from facecast.progress import Progress
@@ -46,9 +46,7 @@ def write_strip(path: Path, frames: np.ndarray, cols: int = COLS) -> dict:
                             [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
     if not ok:
         raise PerceptualError(f"{path}: cannot encode the frame strip")
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_bytes(data.tobytes())
-    os.replace(tmp, path)
+    write_bytes(path, data.tobytes())   # an exclusive temporary file beside it, then renamed
     return {"file": path.name, "w": int(w), "h": int(h), "cols": int(cols), "n": int(n)}
 
 
@@ -99,9 +97,7 @@ def prepare_media(model: Model, corpus: Corpus, specs: list[MovieSpec], degradat
                                               degraded(view, d, level)))
                     bar.update()
                 catalogue["refs"][d][clip.name] = ladder
-    tmp = catalogue_path.with_name("catalogue.json.part")
-    tmp.write_text(json.dumps(catalogue, indent=1))
-    os.replace(tmp, catalogue_path)
+    write_text(catalogue_path, json.dumps(catalogue, indent=1))
     return catalogue
 
 

@@ -28,10 +28,9 @@ def write_cache(path: Path | None, arrays: dict[str, np.ndarray]) -> None:
     if path is None:
         return
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".part")
-    with open(tmp, "wb") as f:
+    from facecast.files import atomic_write
+    with atomic_write(path) as f:       # an exclusive temporary file beside it, then renamed
         np.savez(f, **arrays)
-    tmp.replace(path)
 
 
 def source_id(*paths) -> str:

@@ -338,12 +338,11 @@ def save_models(models: PhoneModels, path) -> None:
     from pathlib import Path
 
     path = Path(path)
-    tmp = path.with_name(path.name + ".part")
-    with open(tmp, "wb") as f:
+    from facecast.files import atomic_write
+    with atomic_write(path) as f:       # an exclusive temporary file beside it, then renamed
         np.savez(f, format=np.array(HMM_FORMAT), version=np.array(HMM_VERSION),
                  phones=np.array(models.phones), weights=models.weights, means=models.means,
                  variances=models.variances, log_stay=models.log_stay)
-    tmp.replace(path)
 
 
 def load_models(path) -> PhoneModels:

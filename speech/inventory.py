@@ -137,10 +137,9 @@ def save_inventory(inv: Inventory, path: str | Path) -> None:
     for name in _FIELDS[5:]:
         value = getattr(inv, name)
         arrays[name] = np.asarray(value, dtype=str) if name in _STR_FIELDS else np.asarray(value)
-    tmp = path.with_name(path.name + ".part")
-    with open(tmp, "wb") as f:
+    from facecast.files import atomic_write
+    with atomic_write(path) as f:       # an exclusive temporary file beside it, then renamed
         np.savez_compressed(f, **arrays)
-    tmp.replace(path)
 
 
 def _need(path, cond: bool, what: str) -> None:

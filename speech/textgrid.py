@@ -50,9 +50,8 @@ def format_textgrid(tiers: dict[str, list[Interval]], xmax: float) -> str:
 
 def write_textgrid(path: str | Path, tiers: dict[str, list[Interval]], xmax: float) -> None:
     path = Path(path)
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_text(format_textgrid(tiers, xmax), encoding="utf-8")
-    tmp.replace(path)
+    from facecast.files import write_text
+    write_text(path, format_textgrid(tiers, xmax))   # an exclusive temporary file, then renamed
 
 
 def read_tiers(path: str | Path) -> dict[str, list[Interval]]:

@@ -85,9 +85,11 @@ def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: floa
                     part = np.pad(part, ((0, 0), (0, want - part.shape[1])))
                 parts.append(part)
             samples = np.concatenate(parts, axis=1)
-    tmp = path.with_name(path.name + ".part")
+    from facecast.files import atomic_path
     try:
-        with av.open(str(tmp), mode="w", format="mp4") as container:
+        # An exclusive temporary file beside it (a planted symlink is never followed),
+        # renamed over ``path`` once the container is closed.
+        with atomic_path(path) as tmp, av.open(str(tmp), mode="w", format="mp4") as container:
             h, w = frames[0].shape[:2]
             vs = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
             vs.width, vs.height = w + (w % 2), h + (h % 2)
@@ -118,10 +120,6 @@ def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: floa
                         container.mux(packet)
                 for packet in aus.encode(None):
                     container.mux(packet)
-        os.replace(tmp, path)
     except (av.error.FFmpegError, OSError, ValueError) as exc:
         raise VideoWriteError(f"{path}: cannot write video: {exc}") from None
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return len(frames)
