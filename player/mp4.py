@@ -11,6 +11,7 @@ import av
 import numpy as np
 
 from facecast.errors import FacecastError
+from facecast.files import atomic_path
 
 
 class VideoWriteError(FacecastError, OSError):
@@ -26,10 +27,10 @@ def write_mp4(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: float 
     leaves a half-written mp4 under the requested name.
     """
     path = Path(path)
-    tmp = path.with_name(path.name + ".part")
     count = 0
     try:
-        with av.open(str(tmp), mode="w", format="mp4") as container:
+        # An exclusive temporary name beside the target: a planted symlink is never followed.
+        with atomic_path(path) as tmp, av.open(str(tmp), mode="w", format="mp4") as container:
             stream = None
             for frame in frames:
                 if stream is None:
@@ -47,12 +48,8 @@ def write_mp4(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: float 
             if stream is not None:
                 for packet in stream.encode(None):
                     container.mux(packet)
-        if count == 0:
-            raise VideoWriteError(f"{path}: no frames to write")
-        os.replace(tmp, path)
+            if count == 0:
+                raise VideoWriteError(f"{path}: no frames to write")
     except (av.FFmpegError, OSError) as exc:
         raise VideoWriteError(f"{path}: cannot write video: {exc}") from None
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return count

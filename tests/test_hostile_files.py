@@ -436,6 +436,7 @@ def _victim(tmp_path: Path) -> Path:
 def _writers(work):
     from facecast.codec.bitstream import write_stream
     from facecast.perceptual.media import write_strip
+    from facecast.player.mp4 import write_mp4
     from facecast.speech.cache import write_cache
     from facecast.speech.textgrid import Interval, write_textgrid
     from facecast.speech.video import write_video
@@ -446,11 +447,12 @@ def _writers(work):
         "write_cache": ("c.npz", lambda p: write_cache(p, {"x": np.arange(3)})),
         "write_strip": ("s.jpg", lambda p: write_strip(p, frames)),
         "write_video": ("v.mp4", lambda p: write_video(p, list(frames), fps=25.0)),
+        "write_mp4": ("m.mp4", lambda p: write_mp4(p, list(frames), fps=25.0)),
     }
 
 
 @pytest.mark.parametrize("writer", ["write_stream", "write_textgrid", "write_cache", "write_strip",
-                                    "write_video"])
+                                    "write_video", "write_mp4"])
 def test_a_symlink_planted_at_the_part_name_is_not_followed(work, tmp_path, writer):
     """(d) Before: NAME.part was opened by name, so a symlink there had its target overwritten."""
     name, write = _writers(work)[writer]
