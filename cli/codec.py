@@ -22,7 +22,7 @@ from facecast.cli.args import emit, frame_size, frames_per_packet, interval_seco
 from facecast.model.segments import owns_pixels
 from facecast.errors import ModelError
 from facecast.model.clips import input_params
-from facecast.params import ParamFileError, write_params
+from facecast.params import FrameParams, ParamFileError, write_params
 
 
 # ---------------------------------------------------------------- encode
@@ -168,6 +168,64 @@ def _face_box(renderer, model, frame) -> tuple[np.ndarray, np.ndarray] | None:
     return lo, hi
 
 
+def _decode_canvas(args, stream, good: list, counts: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(background, shift of every pose into it): --background / --size, or a canvas around
+    every decoded face with 16 px of margin, at most MAX_CANVAS_SIDE a side (centred on
+    the median face if the faces spread wider)."""
+    background = _background(args.background, args.size)
+    if background is not None:
+        return background, np.zeros(2)
+    if not good:
+        raise ParamFileError(f"{stream}: no decoded frame has a face within the canvas "
+                             f"limit (MAX_CANVAS_SIDE = {MAX_CANVAS_SIDE} px): absurd poses")
+    lo = np.floor(np.min([b[0] for b in good], axis=0)) - 16
+    hi = np.ceil(np.max([b[1] for b in good], axis=0)) + 16
+    if np.any(hi - lo > MAX_CANVAS_SIDE):
+        counts["canvas_clamped"] = True
+        centre = np.median([(b[0] + b[1]) / 2 for b in good], axis=0)
+        side = np.minimum(hi - lo, MAX_CANVAS_SIDE)
+        lo = np.floor(centre - side / 2)
+        hi = lo + side
+    w, h = (int(v) + (int(v) % 2) for v in (hi - lo))
+    w, h = min(w, MAX_CANVAS_SIDE), min(h, MAX_CANVAS_SIDE)
+    return np.full((h, w, 3), 128, np.uint8), -lo
+
+
+def _rendered(model, frames, boxes, background, shift, max_gap: int, counts: dict):
+    """The output frames: each decoded frame rendered, a short gap held on the last frame,
+    a gap over ``max_gap`` re-anchored (nothing written for it), an absurd pose replaced by
+    the last frame, and nothing beyond MAX_OUTPUT_FRAMES (each case counted)."""
+    from facecast.player.renderers import renderers
+
+    renderer = renderers.get("model")
+    last, previous_pts, written = None, None, 0
+    for f, box in zip(frames, boxes):
+        if written >= MAX_OUTPUT_FRAMES:
+            counts["frames_beyond_limit"] += 1
+            continue
+        if previous_pts is not None:
+            gap = f.pts - previous_pts - 1
+            if gap > max_gap:                 # re-anchor: the missing frames are not written
+                counts["gaps_reanchored"] += 1
+                counts["frames_not_held"] += gap
+                gap = 0
+            for _ in range(min(gap, MAX_OUTPUT_FRAMES - written)):    # hold the last frame
+                written += 1
+                yield last
+            if written >= MAX_OUTPUT_FRAMES:
+                counts["frames_beyond_limit"] += 1
+                continue
+        previous_pts = f.pts
+        if box is None:                       # an absurd pose: the last frame stands in
+            last = background.copy() if last is None else last
+        else:
+            pose = np.array(f.pose, dtype=np.float64)
+            pose[2:] += shift
+            last = renderer.render(model, FrameParams(f.pts, pose, f.c, f.segments), background)
+        written += 1
+        yield last
+
+
 def cmd_decode(args) -> int:
     from facecast.model.modelio import load_model
     from facecast.player.mp4 import write_mp4
@@ -185,76 +243,15 @@ def cmd_decode(args) -> int:
               "(MAX_OUTPUT_FRAMES)", file=sys.stderr)
     if not frames:
         raise ParamFileError(f"{args.stream}: no frame could be decoded")
-    renderer = model.renderer
-    boxes = [_face_box(renderer, model, f) for f in frames]
+    boxes = [_face_box(model.renderer, model, f) for f in frames]
     good = [b for b in boxes if b is not None]
     counts = {"poses_skipped": len(boxes) - len(good), "gaps_reanchored": 0, "frames_not_held": 0,
               "canvas_clamped": False, "frames_beyond_limit": 0,
               "packets_not_decoded": decoding["packets_not_decoded"]}
-    background = _background(args.background, args.size)
-    shift = np.zeros(2)
-    if background is None:
-        if not good:
-            raise ParamFileError(f"{args.stream}: no decoded frame has a face within the canvas "
-                                 f"limit (MAX_CANVAS_SIDE = {MAX_CANVAS_SIDE} px): absurd poses")
-        # No size given: a canvas around every decoded face, 16 px of margin, at most
-        # MAX_CANVAS_SIDE a side (centred on the median face if the faces spread wider).
-        lo = np.floor(np.min([b[0] for b in good], axis=0)) - 16
-        hi = np.ceil(np.max([b[1] for b in good], axis=0)) + 16
-        if np.any(hi - lo > MAX_CANVAS_SIDE):
-            counts["canvas_clamped"] = True
-            centre = np.median([(b[0] + b[1]) / 2 for b in good], axis=0)
-            side = np.minimum(hi - lo, MAX_CANVAS_SIDE)
-            lo = np.floor(centre - side / 2)
-            hi = lo + side
-        w, h = (int(v) + (int(v) % 2) for v in (hi - lo))
-        w, h = min(w, MAX_CANVAS_SIDE), min(h, MAX_CANVAS_SIDE)
-        background = np.full((h, w, 3), 128, np.uint8)
-        shift = -lo
+    background, shift = _decode_canvas(args, args.stream, good, counts)
     rate = float(header.rate)
-    max_gap = int(MAX_GAP_SECONDS * rate)
-    written = [0]
-
-    def rendered():
-        from facecast.model.combined import render
-        segments = getattr(model, "segments", ())
-        last, previous_pts = None, None
-        for f, box in zip(frames, boxes):
-            if written[0] >= MAX_OUTPUT_FRAMES:
-                counts["frames_beyond_limit"] += 1
-                continue
-            if previous_pts is not None:
-                gap = f.pts - previous_pts - 1
-                if gap > max_gap:                 # re-anchor: the missing frames are not written
-                    counts["gaps_reanchored"] += 1
-                    counts["frames_not_held"] += gap
-                    gap = 0
-                for _ in range(min(gap, MAX_OUTPUT_FRAMES - written[0])):  # hold the last frame
-                    written[0] += 1
-                    yield last
-                if written[0] >= MAX_OUTPUT_FRAMES:
-                    counts["frames_beyond_limit"] += 1
-                    continue
-            previous_pts = f.pts
-            if box is None:                       # an absurd pose: the last frame stands in
-                if last is None:
-                    last = background.copy()
-                written[0] += 1
-                yield last
-                continue
-            pose = np.array(f.pose, dtype=np.float64)
-            pose[2:] += shift
-            if segments and any(w is not None for w in f.segments):
-                from facecast.model.segments import render_with_segments
-                weights = list(f.segments) + [None] * (len(segments) - len(f.segments))
-                c_full = np.concatenate([f.c, np.zeros(model.t_combined - len(f.c))])
-                last = render_with_segments(model, pose, c_full, weights, background)
-            else:
-                last = render(model, pose, f.c, background)
-            written[0] += 1
-            yield last
-
-    n = write_mp4(args.output, rendered(), fps=rate)
+    n = write_mp4(args.output, _rendered(model, frames, boxes, background, shift,
+                                         int(MAX_GAP_SECONDS * rate), counts), fps=rate)
     summary = {"output": str(args.output), "frames": n, "fps": rate, "decoded": len(frames),
                "packets_rejected": len(problems), **counts,
                "limits": {"MAX_GAP_SECONDS": MAX_GAP_SECONDS, "MAX_OUTPUT_FRAMES": MAX_OUTPUT_FRAMES,
