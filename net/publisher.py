@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 
-import numpy as np
 import zmq
 
 from facecast.codec.bitstream import Decoder, Packet, StreamHeader, read_stream
@@ -127,16 +126,14 @@ def tracked_video_source(model, model_path, path, kbps: float, intra_seconds: fl
     from facecast.track.appearance import fitting_appearance
     from facecast.track.tracker import Tracker
     from facecast.corpus.reader import video_rate
-    from facecast.params import FrameParams
     from facecast.corpus.reader import iter_video
 
     appearance, _ = fitting_appearance(model, model_path, None)
     tracker = Tracker(model, FittingModel(model, appearance=appearance))
 
     def frames():
-        for index, image in enumerate(iter_video(path)):
-            fit = tracker.track(image)
-            yield FrameParams(index, np.asarray(fit.pose, np.float64), np.asarray(fit.c, np.float64))
+        for image in iter_video(path):
+            yield tracker.track(image).frame          # pts: the frame's index in the video
 
     return live_source(model, frames(), kbps, Fraction(video_rate(path)), intra_seconds,
                        frames_per_packet, Path(path).name)

@@ -51,7 +51,8 @@ def test_tracking_a_held_out_clip_from_the_detector(model, fitting, held_out):
     assert np.mean(errors) < 0.003 and np.max(errors) < 0.006
     assert min(r.quality for r in results) > 0.9 and not any(r.lost for r in results)
     # c is the model's own projection of the tracked landmarks
-    assert all(r.c.shape == (model.t_combined,) and np.all(np.isfinite(r.c)) for r in results)
+    assert all(r.frame.c.shape == (model.t_combined,) and np.all(np.isfinite(r.frame.c)) for r in results)
+    assert [r.frame.pts for r in results] == list(range(len(results)))     # pts: the frame index
 
 
 def test_a_wrong_start_is_worse_than_the_fit(model, fitting, held_out):
@@ -86,7 +87,7 @@ def test_no_face_is_flagged_without_a_crash(model, fitting, held_out, kind):
     for start in (None, truth[0]):
         results = Tracker(model, fitting, start=start).track_all(video)
         assert all(r.lost and r.quality < 0.2 for r in results)
-        assert all(np.all(np.isfinite(r.pose)) and np.all(np.isfinite(r.c)) for r in results)
+        assert all(np.all(np.isfinite(r.frame.pose)) and np.all(np.isfinite(r.frame.c)) for r in results)
 
 
 def test_recovers_after_frames_with_no_face(model, fitting, held_out):

@@ -66,7 +66,7 @@ def evaluate_tracking(model: Model, fitting: FittingModel, corpus: Corpus,
             lm = truth[index].astype(np.float64)
             errors.append(nme(result.landmarks, lm))
             if psnr:
-                pool_track.add(image, render(model, result.pose, result.c, image), lm)
+                pool_track.add(image, render(model, result.frame.pose, result.frame.c, image), lm)
                 pose, c = project(model, image, lm)
                 pool_landmarks.add(image, render(model, pose, c, image), lm)
         bar.update()

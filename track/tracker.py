@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from facecast.model.combined import Model, project
+from facecast.params import FrameParams
 from facecast.track.aam import FittingModel, FitResult, to_gray
 from facecast.track.detect import BOX_OFFSET, BOX_SCALE, detect_faces
 
@@ -36,10 +37,11 @@ DETECT_ITERATIONS = (30, 20)
 
 @dataclass(frozen=True)
 class TrackedFrame:
-    """One frame's result. ``pose``/``c``/``landmarks`` are finite even on a lost frame."""
+    """One frame's result: its parameters, as the encoder takes them (pts = the frame's
+    index in the video tracked), and how the fit went. ``frame.pose``/``frame.c``/
+    ``landmarks`` are finite even on a lost frame."""
 
-    pose: np.ndarray          # (4,) similarity [a, b, tx, ty]
-    c: np.ndarray             # (t,) combined parameters
+    frame: FrameParams        # pts, pose (a, b, tx, ty), c (t,)
     landmarks: np.ndarray     # (p, 2) image pixels
     quality: float            # in [0, 1], higher is better
     lost: bool                # quality below the tracker's threshold
@@ -81,6 +83,7 @@ class Tracker:
     start: np.ndarray | None = None
     _previous: np.ndarray | None = field(default=None, init=False, repr=False)
     _last_good: TrackedFrame | None = field(default=None, init=False, repr=False)
+    _count: int = field(default=0, init=False, repr=False)      # frames tracked: the next pts
 
     def __post_init__(self):
         if self.fitting is None:
@@ -94,6 +97,7 @@ class Tracker:
 
     def track(self, frame: np.ndarray) -> TrackedFrame:
         t0, c0 = time.perf_counter(), time.process_time()
+        pts, self._count = self._count, self._count + 1
         gray = to_gray(frame)
         fm = self.fitting
         best, start = None, "none"
@@ -110,12 +114,12 @@ class Tracker:
                 if best_q >= self.threshold:
                     break
         if best is None:
-            result = self._nothing(frame, time.perf_counter() - t0, time.process_time() - c0)
+            result = self._nothing(frame, pts, time.perf_counter() - t0, time.process_time() - c0)
             self._previous = None
             return result
         lost = best_q < self.threshold
         pose, c = project(self.model, frame, best.landmarks)
-        result = TrackedFrame(pose, c, best.landmarks, best_q, lost, start,
+        result = TrackedFrame(FrameParams(pts, pose, c), best.landmarks, best_q, lost, start,
                               time.perf_counter() - t0, time.process_time() - c0)
         self._previous = None if lost else best.landmarks
         if not lost:
@@ -129,17 +133,18 @@ class Tracker:
     def _quality(self, fit: FitResult) -> float:
         return quality_of(fit, self.fitting.reference_residual)
 
-    def _nothing(self, frame: np.ndarray, seconds: float, cpu: float) -> TrackedFrame:
+    def _nothing(self, frame: np.ndarray, pts: int, seconds: float, cpu: float) -> TrackedFrame:
         """A lost frame with no face found: the last good fit's values, or the mean face centred."""
         if self._last_good is not None:
             g = self._last_good
-            return TrackedFrame(g.pose, g.c, g.landmarks, 0.0, True, "none", seconds, cpu)
+            return TrackedFrame(FrameParams(pts, g.frame.pose, g.frame.c), g.landmarks, 0.0, True,
+                                "none", seconds, cpu)
         h, w = frame.shape[:2]
         fm = self.fitting
         landmarks = fm.shape_from_box((w / 4, h / 4, w / 2, h / 2), BOX_OFFSET, BOX_SCALE)
         pose, _ = fm.project_shape(landmarks)
-        return TrackedFrame(pose, np.zeros(self.model.t_combined), fm.shape(pose, np.zeros(fm.model.t_shape)),
-                            0.0, True, "none", seconds, cpu)
+        return TrackedFrame(FrameParams(pts, pose, np.zeros(self.model.t_combined)),
+                            fm.shape(pose, np.zeros(fm.model.t_shape)), 0.0, True, "none", seconds, cpu)
 
 
 def fitting_model(model: Model, **options) -> FittingModel:

@@ -38,8 +38,8 @@ def write_tracked(path, model: Model, results: list[TrackedFrame], fps: Fraction
     """The tracked frames as a parameter file (see the module doc)."""
     if not results:
         raise CorpusError(f"{path}: no frames were tracked")
-    pose = np.stack([r.pose for r in results])
-    c = np.stack([r.c for r in results])
+    pose = np.stack([r.frame.pose for r in results])
+    c = np.stack([r.frame.c for r in results])
     quality = np.array([r.quality for r in results])
     landmarks = np.stack([r.landmarks for r in results])
     write_params(path, Sequence(pose, c, rate=fps), quality=quality, landmarks=landmarks)
@@ -75,7 +75,7 @@ def tracked_clip_params(model: Model, corpus: Corpus, fitting, keep_images: bool
         rows = [i for i in range(min(len(tracked), len(truth))) if np.all(np.isfinite(truth[i]))]
         if not rows:
             continue
-        seq = Sequence(np.array([tracked[i].pose for i in rows]), np.array([tracked[i].c for i in rows]),
+        seq = Sequence(np.array([tracked[i].frame.pose for i in rows]), np.array([tracked[i].frame.c for i in rows]),
                        np.array(rows), len(truth), rate=video_rate(clip))
         yield ClipParams(clip, [video[i] for i in rows] if keep_images else [],
                          [truth[i] for i in rows], seq)
