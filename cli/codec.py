@@ -279,8 +279,8 @@ def cmd_eval_codec(args) -> int:
     corpus = open_corpus(args.corpus)
     fitting = None
     if args.track:
-        from facecast.cli.track import _fitting
-        fitting = _fitting(model, args.model, corpus, progress=not args.quiet)
+        from facecast.cli.track import fitting_for
+        fitting = fitting_for(model, args.model, corpus, progress=not args.quiet)
     sample = training_sample(model, corpus, args.training_clips) if args.plan == "training" else None
     result = eval_codec(model, corpus, args.kbps, held_out=not args.all_clips, clips=args.clips,
                         plan=args.plan, training_sample=sample, intra_seconds=args.intra,

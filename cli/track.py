@@ -7,7 +7,7 @@ import sys
 from facecast.cli.args import emit, fraction, positive_int
 
 
-def _fitting(model, model_path, corpus, progress: bool):
+def fitting_for(model, model_path, corpus, progress: bool):
     from facecast.track.aam import FittingModel
     from facecast.track.appearance import fitting_appearance
 
@@ -24,7 +24,7 @@ def cmd_track(args) -> int:
 
     model = load_model(args.model)
     corpus = open_corpus(args.corpus) if args.corpus else None
-    fitting = _fitting(model, args.model, corpus, not args.quiet)
+    fitting = fitting_for(model, args.model, corpus, not args.quiet)
     start = None
     if args.start is not None:
         from facecast.corpus.landmark_import import first_face
@@ -65,7 +65,7 @@ def cmd_eval_track(args) -> int:
     cv2.setNumThreads(1)          # fps is quoted for one thread, OpenCV's workers included
     model = load_model(args.model)
     corpus = open_corpus(args.corpus)
-    fitting = _fitting(model, args.model, corpus, not args.quiet)
+    fitting = fitting_for(model, args.model, corpus, not args.quiet)
     chosen = held_out_clips(model, corpus, held_out=not args.all, clips=args.clips)
     result = evaluate_tracking(model, fitting, chosen, threshold=args.threshold,
                                progress=not args.quiet)
