@@ -51,3 +51,23 @@ def install_example(example, tmp_path_factory, dist_name: str):
     assert done.returncode == 0, done.stderr
     assert list(target.glob(f"{dist_name}-*.dist-info/entry_points.txt"))
     return target
+
+
+def time_limit(seconds: int):
+    """A context in which SIGALRM raises TimeoutError after ``seconds``: a test of a live
+    path fails instead of hanging the suite."""
+    import signal
+    from contextlib import contextmanager
+
+    @contextmanager
+    def limit():
+        def fail(signum, frame):
+            raise TimeoutError(f"test exceeded its {seconds} s deadline")
+        old = signal.signal(signal.SIGALRM, fail)
+        signal.alarm(seconds)
+        try:
+            yield
+        finally:
+            signal.alarm(0)
+            signal.signal(signal.SIGALRM, old)
+    return limit()

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
 import threading
 import time
 
 import cv2
 import numpy as np
 import pytest
+
+from cli_helpers import time_limit
 
 from facecast.model.modelio import save_model
 from facecast.net.loopback import encode, moving_params, running, source_of
@@ -39,13 +40,8 @@ def _browser_or_skip() -> str:
 
 @pytest.fixture(autouse=True)
 def deadline():
-    def fail(signum, frame):
-        raise TimeoutError("test exceeded its 45 s deadline")
-    old = signal.signal(signal.SIGALRM, fail)
-    signal.alarm(45)
-    yield
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, old)
+    with time_limit(45):
+        yield
 
 
 def _decode_png(data: bytes) -> np.ndarray:

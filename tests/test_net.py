@@ -7,12 +7,13 @@ Every test has a deadline (SIGALRM) so a hang fails instead of stalling CI.
 
 from __future__ import annotations
 
-import signal
 import threading
 import time
 
 import numpy as np
 import pytest
+
+from cli_helpers import time_limit
 import zmq
 
 from facecast.model.modelio import save_model
@@ -31,13 +32,8 @@ N_FRAMES = 50           # 2 s of stream, 0.5 s of wall time at SPEED
 
 @pytest.fixture(autouse=True)
 def deadline():
-    def fail(signum, frame):
-        raise TimeoutError("test exceeded its 30 s deadline")
-    old = signal.signal(signal.SIGALRM, fail)
-    signal.alarm(30)
-    yield
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, old)
+    with time_limit(30):
+        yield
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,6 @@ import importlib.metadata
 import io
 import json
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -26,7 +25,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cli_helpers import install_example
+from cli_helpers import time_limit, install_example
 
 from facecast.errors import PluginError
 from facecast.player.sinks import open_output, outputs
@@ -39,13 +38,8 @@ PLUGINS = list(outputs)
 
 @pytest.fixture(autouse=True)
 def deadline():
-    def fail(signum, frame):
-        raise TimeoutError("test exceeded its 120 s deadline")
-    old = signal.signal(signal.SIGALRM, fail)
-    signal.alarm(120)
-    yield
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, old)
+    with time_limit(120):
+        yield
 
 
 def _frames(n=3, size=(21, 33), fps=25.0, skip=()):

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import sys
 
 import av
 import numpy as np
 import pytest
+
+from cli_helpers import time_limit
 
 from facecast.codec.bitstream import write_stream
 from facecast.model.modelio import save_model
@@ -21,13 +22,8 @@ from facecast.plugins.interpolation import interpolators
 
 @pytest.fixture(autouse=True)
 def deadline():
-    def fail(signum, frame):
-        raise TimeoutError("test exceeded its 40 s deadline")
-    old = signal.signal(signal.SIGALRM, fail)
-    signal.alarm(40)
-    yield
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, old)
+    with time_limit(40):
+        yield
 
 
 def _line(pts):
