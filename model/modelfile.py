@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import stat
 import struct
 from collections.abc import Mapping
 from typing import Any
@@ -23,7 +22,7 @@ import msgpack
 import numpy as np
 
 from facecast.errors import ModelFileError
-from facecast.files import atomic_write, file_kind
+from facecast.files import atomic_write, open_regular
 
 __all__ = [
     "MAGIC",
@@ -506,7 +505,6 @@ def _check_expect(expect: Mapping[str, tuple[Any, int | None]] | None) -> dict[s
     return out
 
 
-_O_NONBLOCK = getattr(os, "O_NONBLOCK", 0)
 
 
 def read_model_file(
@@ -527,20 +525,9 @@ def read_model_file(
     limit_name = "MAX_MODEL_FILE_BYTES" if max_bytes is None else \
         "MAX_MODEL_BYTES" if max_bytes == MAX_MODEL_BYTES else "max_bytes"
     try:
-        # Without blocking: opening a FIFO for reading would wait for a writer for ever.
-        fd = os.open(path, os.O_RDONLY | _O_NONBLOCK | getattr(os, "O_BINARY", 0))
-        try:
-            st = os.fstat(fd)
-            if not stat.S_ISREG(st.st_mode):
-                raise ModelFileError(f"{where}: not a regular file ({file_kind(st)})")
-            if _O_NONBLOCK:
-                os.set_blocking(fd, True)
-            f = os.fdopen(fd, "rb")
-        except BaseException:
-            os.close(fd)
-            raise
+        # Opened without blocking: a FIFO would wait for a writer for ever.
+        f, size = open_regular(path)
         with f:
-            size = st.st_size
             # Look at the first bytes before reading a file that may not be ours at all.
             _check_prefix(f.read(_PREFIX.size), size, where)
             if size > limit:
