@@ -505,8 +505,6 @@ def _check_expect(expect: Mapping[str, tuple[Any, int | None]] | None) -> dict[s
     return out
 
 
-
-
 def read_model_file(
     path: str | os.PathLike, expect: Mapping[str, tuple[Any, int | None]] | None = None,
     max_bytes: int | None = None,
