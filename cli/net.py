@@ -47,14 +47,31 @@ def _loss(text: str) -> float:
 
 
 class _StopOnSignals:
-    """SIGTERM and SIGINT set ``event`` (a clean stop: summaries printed, files closed) while in use."""
+    """SIGTERM and SIGINT set ``event`` (a clean stop: summaries printed, files closed) while in use.
+
+    Every loop of serve, relay and play checks the event at least every 100 ms, so the
+    command ends within a second and says so in one line (``said``). A second signal
+    while stopping is the default action of that signal (SIGINT: "interrupted").
+    """
+
+    def __init__(self, command: str):
+        self.command = command
+        self.signal_name: str | None = None
+
+    def _handle(self, signum, frame) -> None:
+        if self.event.is_set():                       # a second signal: stop now
+            signal.signal(signum, self.previous.get(signum, signal.SIG_DFL))
+            signal.raise_signal(signum)
+            return
+        self.signal_name = signal.Signals(signum).name
+        self.event.set()
 
     def __enter__(self) -> threading.Event:
         self.event = threading.Event()
         self.previous = {}
         for sig in (signal.SIGTERM, signal.SIGINT):
             try:
-                self.previous[sig] = signal.signal(sig, lambda signum, frame: self.event.set())
+                self.previous[sig] = signal.signal(sig, self._handle)
             except ValueError:          # not the main thread
                 pass
         return self.event
@@ -62,6 +79,11 @@ class _StopOnSignals:
     def __exit__(self, *exc) -> None:
         for sig, handler in self.previous.items():
             signal.signal(sig, handler)
+
+    def said(self) -> None:
+        """The one line that says the command stopped on a signal (if it did)."""
+        if self.signal_name:
+            print(f"facecast: {self.command}: stopped by {self.signal_name}", file=sys.stderr, flush=True)
 
 
 def _curve_options(p, server: bool, client: bool) -> None:
@@ -106,16 +128,19 @@ def cmd_serve(args) -> int:
         source = encoded_source(model, path, args.kbps, args.intra, args.frames_per_packet, args.clip,
                                 args.two_pass)
     curve = load_curve(args.curve_secret, None, args.curve_clients)
+    signals = _StopOnSignals("serve")
     pub = Publisher(args.model, args.bind, curve, args.model_bind)
     print(json.dumps({"bound": pub.endpoint, "model_service": pub.model_endpoint,
                       "model_id": pub.model_id, "session": pub.session, "source": source.name,
                       "kbps": source.kbps, "periods": source.periods}), file=sys.stderr, flush=True)
     try:
-        with _StopOnSignals() as stop:
+        with signals as stop:
+            pub.stop_event = stop
             stats = pub.run(source, loop=args.loop, speed=args.speed, stop=stop,
                             warmup_s=args.warmup or 0.0)
     finally:
         pub.close()
+    signals.said()
     if args.json:
         print(json.dumps(stats))
     return 0
@@ -134,11 +159,13 @@ def cmd_relay(args) -> int:
                   args.model_endpoint, log=lambda text: print(f"facecast: {text}", file=sys.stderr))
     print(json.dumps({"bound": relay.endpoint, "model_service": relay.model_endpoint,
                       "upstream": args.connect}), file=sys.stderr, flush=True)
+    signals = _StopOnSignals("relay")
     try:
-        with _StopOnSignals() as stop:
+        with signals as stop:
             stats = relay.run(stop)
     finally:
         relay.close()
+    signals.said()
     if args.json:
         print(json.dumps(stats))
     return 0
@@ -212,11 +239,13 @@ def cmd_play(args) -> int:
     # Raw frames on stdout take it: the JSON summary goes to stderr instead.
     raw_out = any(getattr(sink, "uses_stdout", False) for sink in sinks)
     player.sinks = sinks
+    signals = _StopOnSignals("play")
     try:
-        with _StopOnSignals() as stop:
+        with signals as stop:
             result = player.run(frames=args.frames, timeout_s=args.timeout, stop=stop)
     finally:
         errors = _close_all(sinks)
+    signals.said()
     if errors:
         raise errors[0]
     if args.output and args.output != "-" and result["frames"]:
@@ -231,7 +260,7 @@ def cmd_play(args) -> int:
         print(f"facecast: {result['frames']} frames, {result['lost_packets']} packets lost, "
               f"{result['concealed_frames']} concealed, latency p50 {result['latency_ms_p50']} ms",
               file=sys.stderr)
-    if result["frames"] == 0:
+    if result["frames"] == 0 and not signals.signal_name:
         from facecast.net.sockets import NetError
         raise NetError(f"{args.connect}: no frame received"
                        + (f" ({player.receiver.last_error})" if player.receiver.last_error else ""))
@@ -242,11 +271,10 @@ def cmd_play(args) -> int:
 
 
 def cmd_keygen(args) -> int:
-    import zmq.auth
-    folder = Path(args.folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    public, secret = zmq.auth.create_certificates(str(folder), args.name)
-    print(json.dumps({"public": public, "secret": secret}))
+    from facecast.net.sockets import write_key_pair
+
+    public, secret = write_key_pair(args.folder, args.name)
+    print(json.dumps({"public": str(public), "secret": str(secret)}))
     return 0
 
 
@@ -326,7 +354,8 @@ def add_commands(subparsers) -> None:
     _curve_options(p, server=False, client=True)
     p.set_defaults(func=cmd_play)
 
-    p = subparsers.add_parser("keygen", help="write a CURVE key pair (NAME.key, NAME.key_secret)")
+    p = subparsers.add_parser("keygen", help="write a CURVE key pair (NAME.key, NAME.key_secret, "
+                                             "the secret readable by its owner only)")
     p.add_argument("folder")
     p.add_argument("name")
     p.set_defaults(func=cmd_keygen)

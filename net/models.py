@@ -45,6 +45,7 @@ CHUNK_BYTES = 256 * 1024
 MODEL_CACHE_DISK_BYTES = 1 << 30        # the cache folder's models, in all (8 of the largest)
 MODEL_CACHE_MEMORY_BYTES = 256 << 20    # models held in memory by one cache, in all
 MAX_BAD_MODELS = 4096                   # ids remembered as refused, the oldest forgotten first
+MODEL_SNDHWM = 16               # replies queued for one downstream peer (each up to 1 MiB)
 BAD_MODEL_RETRY_S = 60.0                # a model that arrived corrupt may be fetched again after this
 STALE_PART_S = 3600.0                   # a temporary file left this long by a crashed writer is removed
 

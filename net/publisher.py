@@ -27,7 +27,7 @@ import zmq
 from facecast.codec.bitstream import Decoder, Packet, StreamHeader, read_stream
 from facecast.errors import BitstreamError, ModelError
 from facecast.net import wire
-from facecast.net.models import answer_request
+from facecast.net.models import MODEL_SNDHWM, answer_request
 from facecast.net.sockets import MAX_REQUEST_FRAME, Curve, NetError, bind, configure, endpoint_host
 
 __all__ = ["Publisher", "Source", "stream_source", "encoded_source", "live_source",
@@ -153,6 +153,9 @@ class Publisher:
         self.endpoint = bind(self.pub, bind_endpoint)
         self.models = configure(self.ctx.socket(zmq.ROUTER), curve, server=True,
                                 max_frame=MAX_REQUEST_FRAME)
+        # Before any peer connects (the option applies to pipes made after it): a peer that
+        # asks and never reads has at most MODEL_SNDHWM replies queued.
+        self.models.setsockopt(zmq.SNDHWM, MODEL_SNDHWM)
         if model_bind is None:
             model_bind = f"tcp://{endpoint_host(self.endpoint)}:*" if self.endpoint.startswith("tcp://") \
                 else None
@@ -162,6 +165,7 @@ class Publisher:
         self.session = secrets.randbits(32) if session is None else session
         self.stats = {"packets": 0, "headers": 0, "bytes": 0, "model_requests": 0, "late_s_max": 0.0}
         self._counter = 0
+        self.stop_event = None          # a threading.Event: waits end within 100 ms of it
 
     def _lookup(self, model_id: str):
         return self.model_bytes if model_id == self.model_id else None
@@ -170,8 +174,12 @@ class Publisher:
         """Answer model requests for up to ``timeout_s`` seconds (the pause between packets)."""
         deadline = time.monotonic() + max(timeout_s, 0.0)
         while True:
+            if self.stop_event is not None and self.stop_event.is_set():
+                return
             left = deadline - time.monotonic()
-            if not self.models.poll(max(0, int(left * 1000))):
+            # In slices of 100 ms, so a wait of any length (a warm-up, a stream file whose
+            # send times jump) ends soon after a stop.
+            if not self.models.poll(max(0, int(min(left, 0.1) * 1000))):
                 if left <= 0:
                     return
                 continue

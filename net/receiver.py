@@ -8,11 +8,19 @@ same code runs on a live SUB socket, in benchmarks and under fuzzing. Per messag
 2. a new ``session`` (a publisher restart) resets the decoder and the loss count;
 3. a HEADER whose stream header differs from the current one is parsed, its model
    resolved through ``model_for(header, info)`` (which may fetch it, or refuse the
-   stream by raising ``ForeignModelError``: the one error that is fatal), and a
-   Decoder made;
+   stream by raising ``ForeignModelError``: the one error that is fatal; any other
+   ``FacecastError`` drops the HEADER, counted in ``model_errors``, and
+   ``ModelPendingError`` (the model is on its way) in ``model_pending``), and a
+   Decoder made. A header that does not fit the model (more components or segments,
+   or longer segments, than the model has: checks M1..M4 of spec/bitstream.md) or
+   that ``fits(header, model)`` refuses (the player: a frame rate it cannot show) is
+   dropped and counted in ``unfit_headers``; the decoder the receiver had, if any,
+   goes on, and the next HEADER that fits is taken;
 4. a PACKET's counter is checked against the last one (gaps are ``lost_packets``)
    and the packet decoded; one the decoder rejects (its predecessor was lost, or
    its bytes are bad) is counted in ``undecodable_packets``.
+
+``handle`` raises nothing but ``ForeignModelError`` (spec/wire.md: drop, never die).
 """
 
 from __future__ import annotations
@@ -27,11 +35,15 @@ from facecast.errors import BitstreamError, FacecastError
 from facecast.net import wire
 from facecast.params import FrameParams
 
-__all__ = ["Receiver", "Received", "ForeignModelError", "LossModel"]
+__all__ = ["Receiver", "Received", "ForeignModelError", "ModelPendingError", "LossModel"]
 
 
 class ForeignModelError(FacecastError, LookupError):
     """The stream names a model other than the one this receiver holds: the stream is refused."""
+
+
+class ModelPendingError(FacecastError, LookupError):
+    """The model a HEADER names is being fetched or loaded: that HEADER is dropped for now."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,9 +87,11 @@ class Receiver:
     """Messages of one broadcast in, ``Received`` frames out (see the module docstring)."""
 
     def __init__(self, model_for: Callable[[StreamHeader, dict], object],
-                 loss: LossModel | None = None):
+                 loss: LossModel | None = None,
+                 fits: Callable[[StreamHeader, object], str | None] | None = None):
         self.model_for = model_for
         self.loss = loss
+        self.fits = fits              # (header, model) -> None, or why this receiver cannot play it
         self.session: int | None = None
         self.header_bytes: bytes | None = None
         self.header: StreamHeader | None = None
@@ -89,7 +103,8 @@ class Receiver:
         self.ended = False
         self.stats = {"messages": 0, "malformed": 0, "lost_packets": 0, "undecodable_packets": 0,
                       "waiting_packets": 0, "stale_packets": 0, "decoded_frames": 0, "packets": 0,
-                      "headers": 0, "sessions": 0, "model_errors": 0, "simulated_drops": 0, "packet_bytes": 0}
+                      "headers": 0, "sessions": 0, "model_errors": 0, "model_pending": 0, "unfit_headers": 0,
+                      "internal_errors": 0, "simulated_drops": 0, "packet_bytes": 0}
         self.last_error: str | None = None
 
     def _new_session(self, session: int) -> None:
@@ -100,8 +115,22 @@ class Receiver:
         self.stats["sessions"] += 1
 
     def handle(self, frames: list[bytes], arrival: float) -> list[Received]:
-        """Decoded frames from one message (often none); never raises but ForeignModelError."""
+        """Decoded frames from one message (often none); never raises but ForeignModelError.
+
+        An exception the checks do not name (a bug, met by input nobody foresaw) drops
+        the message too, counted in ``internal_errors`` with its type in ``last_error``.
+        """
         self.stats["messages"] += 1
+        try:
+            return self._handle(frames, arrival)
+        except ForeignModelError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - drop, never die; counted apart from the named drops
+            self.stats["internal_errors"] += 1
+            self.last_error = f"internal error: {type(exc).__name__}: {exc}"
+            return []
+
+    def _handle(self, frames: list[bytes], arrival: float) -> list[Received]:
         try:
             msg = wire.parse_message(frames)
         except wire.WireError as exc:
@@ -136,11 +165,24 @@ class Receiver:
             model = self.model_for(header, msg.info)
         except ForeignModelError:
             raise                                   # the one fatal case: refuse the stream
+        except ModelPendingError as exc:            # on its way: taken at a later HEADER
+            self.stats["model_pending"] += 1
+            self.last_error = str(exc)
+            return []
         except FacecastError as exc:                # e.g. the model service did not answer:
             self.stats["model_errors"] += 1         # try again at the next HEADER
             self.last_error = str(exc)
             return []
-        self.decoder = Decoder(header, model)
+        try:
+            why = self.fits(header, model) if self.fits is not None else None
+            if why is not None:
+                raise BitstreamError(why)
+            decoder = Decoder(header, model)        # M1..M4: n_c, segments against the model
+        except BitstreamError as exc:
+            self.stats["unfit_headers"] += 1
+            self.last_error = f"HEADER: does not fit model {header.model_id}: {exc}"
+            return []
+        self.decoder = decoder
         self.header, self.header_bytes, self.info, self.model = header, msg.stream_header, dict(msg.info), model
         return []
 

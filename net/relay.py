@@ -12,21 +12,43 @@ model" and receivers ask again at the next HEADER.
 
 It is ZeroMQ's proxy pattern written out, rather than ``zmq.proxy``, because
 those two exceptions need to look inside messages.
+
+Against a hostile upstream or downstream (spec/wire.md, "Limits"): a HEADER whose
+stream header does not parse is forwarded (the spec says so) but starts no fetch;
+at most ``MAX_FETCHES`` fetches run at once (others wait for a later HEADER,
+``fetches_deferred``); a model service that cannot be reached (an upstream of
+another transport than tcp://, say) is counted in ``fetch_errors``, never raised;
+at most ``MAX_MODELS_IN_MEMORY`` model files are held in memory; each pass of the
+loop answers at most ``MAX_REQUESTS_PER_PASS`` model requests, and a downstream
+peer that does not read its replies has at most ``MODEL_SNDHWM`` of them queued.
+Anything else that goes wrong with one message is counted in ``internal_errors``
+and the message dropped: the relay keeps serving.
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from collections import OrderedDict
 
 import zmq
 
+from facecast.codec.bitstream import StreamHeader
+from facecast.errors import BitstreamError, FacecastError
 from facecast.net import wire
-from facecast.net.models import ModelCache, ModelFetchError, answer_request, fetch_model
+from facecast.net.models import (CHUNK_BYTES, MODEL_SNDHWM, ModelCache, ModelFetchError, answer_request,
+                                  fetch_model)
 from facecast.net.sockets import (MAX_BROADCAST_FRAME, MAX_REQUEST_FRAME, Curve, bind, configure,
                                   connect, endpoint_host)
 
-__all__ = ["Relay"]
+__all__ = ["Relay", "MAX_FETCHES", "MAX_MODELS_IN_MEMORY", "MAX_REQUESTS_PER_PASS", 
+           "HWM"]
+
+MAX_FETCHES = 2                 # model fetches from upstream at once
+MAX_MODELS_IN_MEMORY = 4        # model files held in memory for answering (the newest used)
+MAX_REQUESTS_PER_PASS = 100     # model requests answered before the loop checks stop again
+HWM = 1000                      # messages queued upstream (SUB) and per subscriber (PUB)
+LOG_INTERVAL_S = 1.0            # at most one fetch error logged a second (all are counted)
 
 
 class Relay:
@@ -42,27 +64,38 @@ class Relay:
         self.log = log or (lambda text: None)
         self.sub = self._subscribe()
         self.pub = configure(self.ctx.socket(zmq.PUB), downstream_curve, server=True)
-        self.pub.setsockopt(zmq.SNDHWM, 10000)
+        self.pub.setsockopt(zmq.SNDHWM, HWM)
         self.endpoint = bind(self.pub, bind_endpoint)
         self.models = configure(self.ctx.socket(zmq.ROUTER), downstream_curve, server=True,
                                 max_frame=MAX_REQUEST_FRAME)
+        self.models.setsockopt(zmq.SNDHWM, MODEL_SNDHWM)
         if model_bind is None and self.endpoint.startswith("tcp://"):
             model_bind = f"tcp://{endpoint_host(self.endpoint)}:*"
         self.model_endpoint = bind(self.models, model_bind) if model_bind else None
         self.model_port = int(self.model_endpoint.rsplit(":", 1)[1]) if self.model_endpoint else 0
-        self._memory: dict[str, bytes] = {}
+        self._memory: OrderedDict[str, bytes] = OrderedDict()
         self._fetching: set[str] = set()
         self._lock = threading.Lock()
         self.stats = {"forwarded": 0, "malformed": 0, "model_requests": 0, "models_fetched": 0,
-                      "fetch_errors": 0, "resubscribed": 0}
+                      "fetch_errors": 0, "fetches_deferred": 0, "unparsed_headers": 0,
+                      "internal_errors": 0, "resubscribed": 0}
+        self.last_error: str | None = None
+        self._last_log = -LOG_INTERVAL_S
 
     def _subscribe(self) -> zmq.Socket:
         sub = configure(self.ctx.socket(zmq.SUB), self.upstream_curve, server=False,
                         max_frame=MAX_BROADCAST_FRAME)
-        sub.setsockopt(zmq.RCVHWM, 10000)
+        sub.setsockopt(zmq.RCVHWM, HWM)
         sub.setsockopt(zmq.SUBSCRIBE, wire.TOPIC)
         connect(sub, self.upstream)
         return sub
+
+    def _remember(self, model_id: str, data: bytes) -> None:
+        with self._lock:
+            self._memory[model_id] = data
+            self._memory.move_to_end(model_id)
+            while len(self._memory) > MAX_MODELS_IN_MEMORY:
+                self._memory.popitem(last=False)
 
     def _lookup(self, model_id: str) -> bytes | None:
         with self._lock:
@@ -70,49 +103,80 @@ class Relay:
         if data is None:
             data = self.cache.read(model_id)
             if data is not None:
-                with self._lock:
-                    self._memory[model_id] = data
+                self._remember(model_id, data)
         return data
+
+    def _progress(self, endpoint: str):
+        last = [0]
+
+        def check(offset: int, total: int) -> None:
+            if offset < total and offset - last[0] < CHUNK_BYTES:   # spec/wire.md: only the last may be short
+                raise ModelFetchError(f"{endpoint}: model reply: a chunk of {offset - last[0]} bytes, "
+                                      f"not the {CHUNK_BYTES} asked, before the end of the file")
+            last[0] = offset
+        return check
 
     def _fetch(self, model_id: str, endpoint: str) -> None:
         try:
-            path = fetch_model(self.ctx, endpoint, model_id, self.cache, self.upstream_curve)
-            data = path.read_bytes()
-            with self._lock:
-                self._memory[model_id] = data
+            path = fetch_model(self.ctx, endpoint, model_id, self.cache, self.upstream_curve,
+                               progress=self._progress(endpoint))
+            self._remember(model_id, path.read_bytes())
             self.stats["models_fetched"] += 1
             self.log(f"relay: cached model {model_id} from {endpoint}")
-        except (ModelFetchError, OSError) as exc:
+        except Exception as exc:  # noqa: BLE001 - a thread of its own: count and log, never die
             self.stats["fetch_errors"] += 1
-            self.log(f"relay: {exc}")
+            self.last_error = str(exc) if isinstance(exc, FacecastError) else f"{type(exc).__name__}: {exc}"
+            now = time.monotonic()
+            if now - self._last_log >= LOG_INTERVAL_S:      # a flood of bad ids is not a flood of lines
+                self._last_log = now
+                self.log(f"relay: {self.last_error}")
         finally:
             with self._lock:
                 self._fetching.discard(model_id)
 
     def _want_model(self, stream_header: bytes, info: dict) -> None:
-        model_id = stream_header[5:21].hex()
+        try:
+            model_id = StreamHeader.from_bytes(stream_header).model_id
+        except BitstreamError:
+            self.stats["unparsed_headers"] += 1     # forwarded as the spec says, but no fetch
+            return
         if self._lookup(model_id) is not None:
             return
-        with self._lock:
-            if model_id in self._fetching:
-                return
-            self._fetching.add(model_id)
         endpoint = self.upstream_model_endpoint
         if endpoint is None:
             port = info.get("model_port", 0)
             if not port:
-                with self._lock:
-                    self._fetching.discard(model_id)
                 return
-            endpoint = f"tcp://{endpoint_host(self.upstream)}:{port}"
+            try:
+                endpoint = f"tcp://{endpoint_host(self.upstream)}:{port}"
+            except FacecastError as exc:            # e.g. an ipc:// upstream: no host to ask
+                self.stats["fetch_errors"] += 1
+                self.last_error = str(exc)
+                return
+        with self._lock:
+            if model_id in self._fetching:
+                return
+            if len(self._fetching) >= MAX_FETCHES:
+                self.stats["fetches_deferred"] += 1
+                return
+            self._fetching.add(model_id)
         threading.Thread(target=self._fetch, args=(model_id, endpoint), daemon=True,
                          name=f"relay-fetch-{model_id[:8]}").start()
 
     def forward(self, frames: list[bytes]) -> None:
+        """One upstream message: dropped (counted) if malformed, else sent on; never raises."""
+        try:
+            self._forward(frames)
+        except Exception as exc:  # noqa: BLE001 - drop, never die; counted apart from malformed
+            self.stats["internal_errors"] += 1
+            self.last_error = f"internal error: {type(exc).__name__}: {exc}"
+
+    def _forward(self, frames: list[bytes]) -> None:
         try:
             msg = wire.parse_message(frames)
-        except wire.WireError:
+        except wire.WireError as exc:
             self.stats["malformed"] += 1
+            self.last_error = str(exc)
             return
         if msg.envelope.kind == wire.HEADER:
             self._want_model(msg.stream_header, msg.info)
@@ -145,7 +209,7 @@ class Relay:
                     except zmq.Again:
                         break
             if self.models in ready:
-                while True:
+                for _ in range(MAX_REQUESTS_PER_PASS):    # then forward again, and check stop
                     try:
                         frames = self.models.recv_multipart(zmq.NOBLOCK)
                     except zmq.Again:

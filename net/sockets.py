@@ -14,8 +14,10 @@ Key files are ZeroMQ certificates, as ``facecast keygen`` or
 
 from __future__ import annotations
 
+import datetime
 import os
 from dataclasses import dataclass
+from pathlib import Path
 from urllib.parse import urlsplit
 
 import zmq
@@ -155,3 +157,54 @@ def endpoint_port(endpoint: str) -> int:
     if parts.port is None:
         raise NetError(f"{endpoint}: no port")
     return parts.port
+
+
+# ---------------------------------------------------------------- key files
+
+
+_SECRET_BANNER = """#   ****  Generated on {0} by facecast keygen  ****
+#   ZeroMQ CURVE **Secret** Certificate
+#   DO NOT PROVIDE THIS FILE TO OTHER USERS nor change its permissions.
+
+"""
+_PUBLIC_BANNER = """#   ****  Generated on {0} by facecast keygen  ****
+#   ZeroMQ CURVE Public Certificate
+#   Exchange securely, or use a secure mechanism to verify the contents
+#   of this file after exchange.
+
+"""
+
+
+def _write_new(path: Path, text: str, mode: int) -> None:
+    """Create ``path`` with ``mode`` from the first byte (never another mode, even for a moment);
+    an existing file is an error, never overwritten."""
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, mode)
+    except FileExistsError:
+        raise NetError(f"{path}: already exists; not overwritten (remove it, or choose another NAME)") \
+            from None
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+
+
+def write_key_pair(folder, name: str) -> tuple[Path, Path]:
+    """``NAME.key`` (public, 0644) and ``NAME.key_secret`` (0600 from creation) in ``folder``, in the
+    format of ZeroMQ certificates (``zmq.auth.load_certificate`` reads them)."""
+    if not name or name in (".", "..") or "/" in name or os.sep in name or "\0" in name:
+        raise NetError(f"keygen: NAME {name!r} must be a plain file name")
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise NetError(f"{folder}: cannot make the key folder: {exc.strerror or exc}") from None
+    public_key, secret_key = (k.decode("ascii") for k in zmq.curve_keypair())
+    now = datetime.datetime.now()
+    public, secret = folder / f"{name}.key", folder / f"{name}.key_secret"
+    curve = f'metadata\ncurve\n    public-key = "{public_key}"\n'
+    _write_new(secret, _SECRET_BANNER.format(now) + curve + f'    secret-key = "{secret_key}"\n', 0o600)
+    try:
+        _write_new(public, _PUBLIC_BANNER.format(now) + curve, 0o644)
+    except BaseException:
+        secret.unlink(missing_ok=True)
+        raise
+    return public, secret

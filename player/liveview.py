@@ -6,12 +6,25 @@ which every mainstream browser shows in an ``<img>``) and the stream's state
 second. ``GET /frame.jpg`` is the latest frame alone. The server runs in
 daemon threads and never blocks the player: each client waits for the newest
 frame, and a slow client skips frames instead of queueing them.
+
+Against hostile clients (issue 17): only GET (and HEAD) of those four paths is
+served, anything else is a status line (404, 501, ...) and the connection closed;
+every socket read or write waits at most ``REQUEST_TIMEOUT`` (10 s), the request
+line and headers must arrive within ``REQUEST_DEADLINE`` (30 s) of the connection;
+at most ``MAX_CONNECTIONS`` (64) connections are served at once and at most
+``MAX_STREAMS`` (16) of them may be MJPEG streams, more are answered 503; an error
+in a handler is one line on stderr, never a traceback.
 """
 
 from __future__ import annotations
 
+import io
 import json
+import select
+import socket
+import sys
 import threading
+import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import cv2
@@ -19,9 +32,18 @@ import numpy as np
 
 from facecast.errors import FacecastError
 
-__all__ = ["LiveView", "LiveViewError"]
+__all__ = ["LiveView", "LiveViewError", "REQUEST_TIMEOUT", "REQUEST_DEADLINE", "MAX_CONNECTIONS",
+           "MAX_STREAMS"]
 
 BOUNDARY = "facecastframe"
+REQUEST_TIMEOUT = 10.0       # seconds any one socket read or write may wait
+REQUEST_DEADLINE = 30.0      # seconds from the connection for the request line and headers
+MAX_CONNECTIONS = 64         # connections served at once; more are answered 503
+MAX_STREAMS = 16             # of which MJPEG streams (each holds its connection while it plays)
+PATHS = ("/", "/index.html", "/state.json", "/frame.jpg", "/stream.mjpg")
+
+_BUSY = (b"HTTP/1.0 503 Service Unavailable\r\nContent-Type: text/plain\r\nContent-Length: 5\r\n"
+         b"Connection: close\r\n\r\nbusy\n")
 
 PAGE = """<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>facecast live</title>
@@ -63,6 +85,33 @@ class LiveViewError(FacecastError, OSError):
     """The live view's port cannot be opened."""
 
 
+def _log(text: str) -> None:
+    try:
+        print(f"facecast: live view: {text}", file=sys.stderr, flush=True)
+    except (OSError, ValueError):
+        pass
+
+
+class _DeadlineReader(io.RawIOBase):
+    """The socket's reading side: each read waits at most ``per_read`` seconds, and none
+    starts after ``deadline`` (time.monotonic()): a client trickling a byte at a time is
+    cut off at the deadline."""
+
+    def __init__(self, sock: socket.socket, deadline: float, per_read: float):
+        super().__init__()
+        self._sock, self._deadline, self._per_read = sock, deadline, per_read
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, buffer) -> int:
+        left = self._deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError("the request did not arrive in time")
+        self._sock.settimeout(min(self._per_read, left))
+        return self._sock.recv_into(buffer)
+
+
 class LiveView:
     """An HTTP server on 127.0.0.1:``port`` (0: any free port; see ``.port``).
 
@@ -76,15 +125,61 @@ class LiveView:
         self._state: dict = {"state": "waiting for the stream"}
         self._closed = False
         self.quality = quality
+        self._slots = threading.BoundedSemaphore(MAX_CONNECTIONS)
+        self._streams = threading.BoundedSemaphore(MAX_STREAMS)
         view = self
 
         class Handler(BaseHTTPRequestHandler):
+            server_version = "facecast-liveview/1"
+            # an unparsable request line is answered with a status line, not as HTTP/0.9
+            default_request_version = "HTTP/1.0"
+            timeout = REQUEST_TIMEOUT
+
             def log_message(self, *args):      # keep the player's stderr for the player
                 pass
 
+            def setup(self):
+                super().setup()
+                self.rfile.close()
+                self.rfile = io.BufferedReader(_DeadlineReader(
+                    self.connection, time.monotonic() + REQUEST_DEADLINE, REQUEST_TIMEOUT))
+                self._head = False
+
+            def handle(self):
+                try:
+                    super().handle()
+                except (OSError, ValueError):   # the client went away, stalled or sent nonsense
+                    self.close_connection = True
+                except Exception as exc:  # noqa: BLE001 - the last resort: one line, never a traceback
+                    self.close_connection = True
+                    _log(f"{type(exc).__name__} on {(getattr(self, 'path', '') or '-')[:100]!r}: {exc}")
+
+            def finish(self):
+                try:
+                    super().finish()
+                except OSError:
+                    pass
+
+            def send_response(self, code, message=None):
+                self.connection.settimeout(REQUEST_TIMEOUT)    # the reader may have shortened it
+                super().send_response(code, message)
+
+            def send_response_only(self, code, message=None):
+                # Every answer has a status line and headers, even to a request line that
+                # says HTTP/0.9 (http.server would send a bare body).
+                if self.request_version == "HTTP/0.9":
+                    self.request_version = "HTTP/1.0"
+                super().send_response_only(code, message)
+
+            def do_HEAD(self):
+                self._head = True
+                self.do_GET()
+
             def do_GET(self):
                 path = self.path.split("?")[0]
-                if path in ("/", "/index.html"):
+                if path not in PATHS:
+                    self._send(404, "text/plain", b"not found")
+                elif path in ("/", "/index.html"):
                     self._send(200, "text/html; charset=utf-8", PAGE.encode())
                 elif path == "/state.json":
                     with view._cond:
@@ -97,20 +192,38 @@ class LiveView:
                         self._send(503, "text/plain", b"no frame yet")
                     else:
                         self._send(200, "image/jpeg", jpeg)
-                elif path == "/stream.mjpg":
-                    self._stream()
+                elif self._head:
+                    self._send(200, f"multipart/x-mixed-replace; boundary={BOUNDARY}", b"")
+                elif not view._streams.acquire(blocking=False):
+                    self._send(503, "text/plain", b"too many live streams\n")
                 else:
-                    self._send(404, "text/plain", b"not found")
+                    try:
+                        self._stream()
+                    finally:
+                        view._streams.release()
 
             def _send(self, code, kind, body):
+                self.close_connection = True
                 self.send_response(code)
                 self.send_header("Content-Type", kind)
                 self.send_header("Content-Length", str(len(body)))
                 self.send_header("Cache-Control", "no-store")
+                self.send_header("Connection", "close")
                 self.end_headers()
-                self.wfile.write(body)
+                if not self._head:
+                    self.wfile.write(body)
+
+            def _gone(self) -> bool:
+                """The client closed its side (a viewer that left while no frame came)."""
+                try:
+                    if not select.select([self.connection], [], [], 0)[0]:
+                        return False
+                    return self.connection.recv(1, socket.MSG_PEEK) == b""
+                except (OSError, ValueError):
+                    return True
 
             def _stream(self):
+                self.close_connection = True
                 self.send_response(200)
                 self.send_header("Content-Type", f"multipart/x-mixed-replace; boundary={BOUNDARY}")
                 self.send_header("Cache-Control", "no-store")
@@ -122,9 +235,13 @@ class LiveView:
                             view._cond.wait_for(lambda: view._serial != seen or view._closed, timeout=1.0)
                             if view._closed:
                                 return
-                            if view._serial == seen or view._jpeg is None:
-                                continue
-                            seen, jpeg = view._serial, view._jpeg
+                            fresh = view._serial != seen and view._jpeg is not None
+                            if fresh:
+                                seen, jpeg = view._serial, view._jpeg
+                        if not fresh:
+                            if self._gone():             # no frame to send: has the client left?
+                                return
+                            continue
                         self.wfile.write(f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\n"
                                          f"Content-Length: {len(jpeg)}\r\n\r\n".encode() + jpeg + b"\r\n")
                         self.wfile.flush()
@@ -134,6 +251,32 @@ class LiveView:
         class Server(ThreadingHTTPServer):
             daemon_threads = True
             allow_reuse_address = True
+
+            def process_request(self, request, client_address):
+                if not view._slots.acquire(blocking=False):
+                    try:
+                        request.settimeout(0.5)
+                        request.sendall(_BUSY)
+                    except OSError:
+                        pass
+                    self.shutdown_request(request)
+                    return
+                try:
+                    super().process_request(request, client_address)
+                except BaseException:
+                    view._slots.release()
+                    raise
+
+            def process_request_thread(self, request, client_address):
+                try:
+                    super().process_request_thread(request, client_address)
+                finally:
+                    view._slots.release()
+
+            def handle_error(self, request, client_address):      # one line, never a traceback
+                exc = sys.exc_info()[1]
+                if not isinstance(exc, OSError):
+                    _log(f"{type(exc).__name__}: {exc}")
 
         try:
             self._server = Server(("127.0.0.1", port), Handler)

@@ -12,27 +12,137 @@ the stream's model into the sinks, the opened output plugins (player/sinks.py),
 each handed an ``OutputFrame``: the image and its display time. The model is the
 one given (a stream for any other is refused), else the cache's, else fetched
 from the model service.
+
+Against a hostile stream (spec/wire.md, "Limits"; every counter is in the summary):
+
+* a model not yet held is fetched and loaded in a thread (``_ModelJob``): the HEADER
+  naming it is dropped (``model_pending``) and handed to the receiver again once the
+  model is ready; meanwhile the loop goes on checking ``stop`` and the timeout and
+  showing frames, and leaves the SUB socket unread (so the packets after that
+  HEADER still decode) for at most ``MODEL_WAIT_S``. A model file whose hash is
+  right but which does not load is deleted from the cache and its id remembered:
+  it is never fetched or parsed again in this run (``bad_models``; HEADERs naming
+  it are dropped, ``bad_model_headers``). A model service that sends a chunk
+  shorter than asked before the end of the file is refused (spec/wire.md).
+* the canvas, cropped around the first face, is at most ``MAX_CANVAS_PIXELS``
+  pixels and ``MAX_CANVAS_SIDE`` a side: a larger crop (a pose scaled 400x) is
+  clamped around its centre (``clamped_canvas``); a frame whose face is not finite or
+  lies beyond ``MAX_COORD`` pixels of the canvas is not drawn, the last image is
+  shown again (``absurd_poses``);
+* a stream whose frame rate is outside ``MIN_RATE``..``MAX_RATE`` fps is unfit for
+  display (``unfit_headers``);
+* the display catches up by skipping in one step, and every loop that waits or
+  emits checks ``stop`` and ``timeout_s``: a pts jump (bounded by the timeline's
+  ``MAX_PTS_GAP``, ``reanchored_gaps``) costs no more than its frames.
 """
 
 from __future__ import annotations
 
 import math
 import sys
+import threading
 import time
+from collections import OrderedDict, deque
 
 import numpy as np
 import zmq
 
+from facecast.errors import FacecastError
 from facecast.net import wire
-from facecast.net.models import ModelCache, fetch_model
-from facecast.net.receiver import ForeignModelError, LossModel, Receiver
+from facecast.net.models import CHUNK_BYTES, ModelCache, ModelFetchError, fetch_model
+from facecast.net.receiver import ForeignModelError, LossModel, ModelPendingError, Receiver
 from facecast.net.sockets import MAX_BROADCAST_FRAME, Curve, configure, connect, endpoint_host
 from facecast.params import FrameParams
 from facecast.player.renderers import padded_c
 from facecast.player.timeline import Timeline
 from facecast.plugins.outputs import OutputFrame
 
-__all__ = ["Player", "percentile"]
+__all__ = ["Player", "percentile", "MAX_CANVAS_PIXELS", "MAX_CANVAS_SIDE", "MAX_COORD",
+           "MIN_RATE", "MAX_RATE", "MODEL_WAIT_S", "MAX_MODELS_HELD", "MAX_BAD_MODELS", "RCVHWM",
+           "MAX_SAMPLES", "MAX_SESSIONS"]
+
+MAX_CANVAS_PIXELS = 1 << 21      # 2,097,152 pixels (1920x1080 fits): the largest canvas a pose may ask for
+MAX_CANVAS_SIDE = 4096           # pixels, either side (as --size)
+MAX_COORD = float(1 << 26)       # a landmark further from the canvas (pixels) is absurd: not drawn
+MIN_RATE, MAX_RATE = 1.0, 240.0  # frame rates (fps) the player shows (as --fps)
+MODEL_WAIT_S = 10.0              # seconds the SUB socket is left unread while a model is fetched
+MAX_MODELS_HELD = 2              # models kept loaded (the newest used)
+MAX_BAD_MODELS = 1024            # model ids remembered as bad
+RCVHWM = 1000                    # messages queued in the SUB socket (then libzmq drops)
+MAX_SAMPLES = 100_000            # latencies, sync errors and output samples kept (the newest)
+MAX_SESSIONS = 1000              # sessions whose first frame's time is kept
+LOG_INTERVAL_S = 1.0             # at most one model error logged a second (all are counted)
+
+
+class _BadModelError(FacecastError, LookupError):
+    """A HEADER names a model that was fetched (its hash right) but does not load."""
+
+
+class _Cancelled(ModelFetchError):
+    """The player stopped while a model was being fetched."""
+
+
+class _ModelJob:
+    """Fetch (if the cache lacks it), load and warm one model, in a daemon thread."""
+
+    def __init__(self, player: "Player", model_id: str, endpoint: str | None):
+        self.model_id, self.endpoint = model_id, endpoint
+        self.done, self.cancel = threading.Event(), threading.Event()
+        self.model = None
+        self.error: str | None = None
+        self.bad = False             # fetched or cached with the right hash, but does not load
+        self.fetched = False
+        self.message: list[bytes] | None = None   # the HEADER to hand the receiver again
+        self.read_since = False      # messages were read while this ran: do not hand it back
+        self.started = time.monotonic()
+        self._player = player
+        threading.Thread(target=self._run, daemon=True, name=f"facecast-model-{model_id[:8]}").start()
+
+    def _progress(self):
+        last = [0]
+
+        def check(offset: int, total: int) -> None:
+            if self.cancel.is_set():
+                raise _Cancelled(f"model {self.model_id}: fetch cancelled")
+            if offset < total and offset - last[0] < CHUNK_BYTES:   # spec/wire.md: only the last may be short
+                raise ModelFetchError(f"{self.endpoint}: model reply: a chunk of {offset - last[0]} "
+                                      f"bytes, not the {CHUNK_BYTES} asked, before the end of the file")
+            last[0] = offset
+        return check
+
+    def _run(self) -> None:
+        from facecast.model.modelio import load_model
+        p = self._player
+        try:
+            path = p.cache.path(self.model_id)
+            if self.endpoint is not None:
+                p._log_limited("fetch", f"fetching model {self.model_id} from {self.endpoint} into {p.cache.folder}")
+                path = fetch_model(p.ctx, self.endpoint, self.model_id, p.cache, p.curve,
+                                   progress=self._progress())
+                self.fetched = True
+            try:
+                model = load_model(path)
+                if model.model_id != self.model_id:        # load_model checks the hash; this the name
+                    raise _BadModelError(f"{path}: is model {model.model_id}, not {self.model_id}")
+                p._warm(model)
+            except Exception as exc:  # noqa: BLE001 - a file from the network: anything may fail
+                self.bad = True
+                self.error = f"model {self.model_id}: does not load ({type(exc).__name__}: {exc})"
+                mark_bad = getattr(p.cache, "mark_bad", None)
+                if mark_bad is not None:
+                    mark_bad(self.model_id, self.error)     # the cache remembers it too, and deletes it
+                try:
+                    path.unlink(missing_ok=True)           # never parsed again, here or next run
+                except OSError:
+                    pass
+                return
+            self.model = model
+        except Exception as exc:  # noqa: BLE001 - fetch errors (or a socket's): retried at the next HEADER
+            self.error = str(exc) if isinstance(exc, FacecastError) else f"{type(exc).__name__}: {exc}"
+            # unless the cache refused the file for what it holds (a cache that checks contents)
+            self.bad = not isinstance(exc, _Cancelled) and p._cache_bad(self.model_id) is not None
+        finally:
+            self.done.set()
 
 
 def percentile(values, q: float) -> float | None:
@@ -75,25 +185,38 @@ class Player:
         self.ctx = ctx or zmq.Context.instance()
         self.log = log or (lambda text: print(f"facecast: {text}", file=sys.stderr))
         self._held = None
-        self._models: dict[str, object] = {}
-        self.receiver = Receiver(self._model_for, loss)
+        self._models: OrderedDict[str, object] = OrderedDict()
+        self.receiver = Receiver(self._model_for, loss, fits=self._fits)
         self.timeline = Timeline(self.interp, 25.0, out_fps, jitter_frames, max_extrapolate)
+        self._job: _ModelJob | None = None
+        self._bad: OrderedDict[str, str] = OrderedDict()    # model id -> why it does not load
+        self._start = 0.0
+        self._last_log: dict[str, float] = {}
+        self.bad_models = 0
+        self.bad_model_headers = 0
+        self.model_fetch_errors = 0
+        self.clamped_canvas = 0
+        self.absurd_poses = 0
         self.fetched_model: str | None = None
         self._background = None
         self._shift = np.zeros(2)
-        self.latencies_ms: list[float] = []
-        self.network_ms: list[float] = []
-        self.lateness_ms: list[float] = []
+        # Measurements over the newest MAX_SAMPLES (a long run, or a flood of frames, holds no more).
+        self.latencies_ms: deque[float] = deque(maxlen=MAX_SAMPLES)
+        self._recent_latencies: deque[float] = deque(maxlen=250)
+        self.network_ms: deque[float] = deque(maxlen=MAX_SAMPLES)
+        self.lateness_ms: deque[float] = deque(maxlen=MAX_SAMPLES)
         self.concealed = 0
         self.rendered = 0
         self.first_frame_s = None
         self.first_decoded_s = None
         self.first_message_s = None
-        self.session_first_s: list[float] = []   # when each session's first frame decoded (s from start)
-        self.session_first_wall: list[float] = []    # the same, as Unix time (to compare across processes)
+        # When each session's first frame decoded (s from start), and the same as Unix time (to
+        # compare across processes): the first MAX_SESSIONS sessions.
+        self.session_first_s: list[float] = []
+        self.session_first_wall: list[float] = []
         self._sessions_seen: set[int] = set()
         self.last_frame: np.ndarray | None = None
-        self.samples = []      # (index, stream_time, concealed) of every output frame, for tests
+        self.samples: deque = deque(maxlen=MAX_SAMPLES)  # (index, stream_time, concealed) per output frame
         self.keep_frames = False
         self.shown: list[FrameParams] = []   # every output frame's parameters, if keep_frames
 
@@ -113,8 +236,14 @@ class Player:
                     "(play without --model to fetch the stream's own model)")
             return self._held
         if model_id in self._models:
+            self._models.move_to_end(model_id)
             return self._models[model_id]
-        path = self.cache.path(model_id)
+        if model_id in self._bad or self._cache_bad(model_id) is not None:
+            self.bad_model_headers += 1
+            raise _BadModelError(f"{self._bad.get(model_id) or self._cache_bad(model_id)}; refused")
+        if self._job is not None:
+            raise ModelPendingError(f"model {self._job.model_id}: being fetched or loaded")
+        endpoint = None
         if not self.cache.has(model_id):
             endpoint = self.model_endpoint
             if endpoint is None:
@@ -124,15 +253,49 @@ class Player:
                                             f"which is not in {self.cache.folder}, and the publisher "
                                             "offers no model service")
                 endpoint = f"tcp://{endpoint_host(self.endpoint)}:{port}"
-            self.log(f"fetching model {model_id} from {endpoint} into {self.cache.folder}")
-            path = fetch_model(self.ctx, endpoint, model_id, self.cache, self.curve)
-            self.fetched_model = model_id
-        model = load_model(path)
-        if model.model_id != model_id:        # load_model checks the hash; this the name
-            raise ForeignModelError(f"{path}: is model {model.model_id}, not {model_id}")
-        self._warm(model)
-        self._models[model_id] = model
-        return model
+        self._job = _ModelJob(self, model_id, endpoint)
+        raise ModelPendingError(f"model {model_id}: being {'fetched' if endpoint else 'loaded'}")
+
+    def _finish_job(self) -> None:
+        """The model job is done: keep its model (and hand its HEADER back) or remember why not."""
+        job, self._job = self._job, None
+        if job.model is not None:
+            self._models[job.model_id] = job.model
+            while len(self._models) > MAX_MODELS_HELD:
+                self._models.popitem(last=False)
+            if job.fetched:
+                self.fetched_model = job.model_id
+            if job.message is not None and not job.read_since:
+                self.feed(job.message, self._clock(), self._start)
+            return
+        self.receiver.last_error = job.error
+        if not job.bad:
+            self.model_fetch_errors += 1        # retried at the next HEADER naming it
+        if job.bad:
+            self.bad_models += 1
+            self._bad[job.model_id] = job.error
+            while len(self._bad) > MAX_BAD_MODELS:
+                self._bad.popitem(last=False)
+        self._log_limited("error", f"{job.error}{'; deleted from the cache' if job.bad else ''}")
+
+    def _log_limited(self, kind: str, text: str) -> None:
+        """Log, a line of each kind at most every LOG_INTERVAL_S: a flood of bad model ids is
+        not a flood of lines (each is counted)."""
+        now = time.monotonic()
+        if now - self._last_log.get(kind, -LOG_INTERVAL_S) >= LOG_INTERVAL_S:
+            self._last_log[kind] = now
+            self.log(text)
+
+    def _cache_bad(self, model_id: str) -> str | None:
+        """Why the model cache refuses ``model_id``, if it keeps such a list (net/models.py)."""
+        bad = getattr(self.cache, "bad", None)
+        return bad(model_id) if bad is not None else None
+
+    def _fits(self, header, model) -> str | None:
+        rate = float(header.rate)
+        if not MIN_RATE <= rate <= MAX_RATE:
+            return f"rate: {rate:g} fps, this player shows {MIN_RATE:g}..{MAX_RATE:g}"
+        return None
 
     def _warm(self, model) -> None:
         """Build the renderer's matrices now, before the display clock starts, not at frame 1."""
@@ -141,29 +304,58 @@ class Player:
 
     # ------------------------------------------------------------ rendering
 
-    def _canvas(self, model, frame: FrameParams) -> None:
-        renderer = model.renderer
+    def _canvas(self, model, frame: FrameParams) -> bool:
+        """Make the canvas (False: this frame cannot size it; the next one will be tried)."""
         if self.size is not None:
             w, h = self.size
             self._background = np.full((h, w, 3), 128, np.uint8)
-            return
-        # A crop around the first face, half its size again on every side, even-sized.
-        lm = renderer.landmarks(frame.pose, padded_c(model, frame.c))
+            return True
+        # A crop around the first face, half its size again on every side, even-sized,
+        # clamped around its centre to MAX_CANVAS_SIDE a side and MAX_CANVAS_PIXELS.
+        lm = model.renderer.landmarks(frame.pose, padded_c(model, frame.c))
+        if not np.isfinite(lm).all():
+            return False
         lo, hi = lm.min(axis=0), lm.max(axis=0)
         pad = 0.5 * (hi - lo)
         lo, hi = np.floor(lo - pad), np.ceil(hi + pad)
-        w, h = (int(v) + int(v) % 2 for v in (hi - lo))
+        size = hi - lo
+        if (size < 16).any() or (size > MAX_CANVAS_SIDE).any() or size[0] * size[1] > MAX_CANVAS_PIXELS:
+            # An absurd first face (a pose scaled 400x, or 0x): the canvas is clamped around
+            # its centre; later faces are drawn into it, clipped (the renderer never draws
+            # outside the canvas).
+            self.clamped_canvas += 1
+            centre = (lo + hi) / 2
+            size = np.clip(size, 16, MAX_CANVAS_SIDE)
+            if size[0] * size[1] > MAX_CANVAS_PIXELS:
+                size = np.maximum(16.0, size * math.sqrt(MAX_CANVAS_PIXELS / (size[0] * size[1])))
+            size = 2 * np.floor(size / 2)
+            lo = np.floor(centre - size / 2)
+        w, h = (int(v) + int(v) % 2 for v in size)
         self._background = np.full((h, w, 3), 128, np.uint8)
         self._shift = -lo
+        return True
+
+    def _absurd(self, model, pose: np.ndarray, c: np.ndarray) -> bool:
+        """A face that is not finite, or lies further than MAX_COORD pixels from the canvas."""
+        if not (np.isfinite(pose).all() and np.isfinite(c).all()):
+            return True
+        lm = model.renderer.landmarks(pose, padded_c(model, c))
+        h, w = self._background.shape[:2]
+        return not (np.isfinite(lm).all() and lm.min() > -MAX_COORD
+                    and lm.max() < MAX_COORD + max(w, h))
 
     def _render(self, frame: FrameParams) -> np.ndarray | None:
         model = self.receiver.model
         if model is None:
             return self.last_frame
-        if self._background is None:
-            self._canvas(model, frame)
+        if self._background is None and not self._canvas(model, frame):
+            self.absurd_poses += 1
+            return self.last_frame
         pose = np.array(frame.pose, dtype=np.float64)
         pose[2:] += self._shift            # into the canvas cropped around the first face
+        if self._absurd(model, pose, np.asarray(frame.c, dtype=np.float64)):
+            self.absurd_poses += 1
+            return self.last_frame
         moved = FrameParams(frame.pts, pose, frame.c, frame.segments)
         return self.renderer.render(model, moved, self._background)
 
@@ -184,8 +376,8 @@ class Player:
             "lost_packets": r.stats["lost_packets"],
             "concealed_frames": self.concealed,
             "malformed": r.stats["malformed"],
-            "latency_ms_p50": percentile(self.latencies_ms[-250:], 50),
-            "latency_ms_p99": percentile(self.latencies_ms[-250:], 99),
+            "latency_ms_p50": percentile(self._recent_latencies, 50),
+            "latency_ms_p99": percentile(self._recent_latencies, 99),
             "interp": self.interp.name,
         }
 
@@ -208,12 +400,18 @@ class Player:
             "interp": self.interp.name,
             "fps": self.timeline.out_fps,
             "jitter_frames": self.jitter_frames,
-            "session_first_s": self.session_first_s,
-            "session_first_wall": self.session_first_wall,
+            "session_first_s": list(self.session_first_s),
+            "session_first_wall": list(self.session_first_wall),
             "first_message_s": self.first_message_s,
             "reanchored": self.timeline.reanchored,
+            "reanchored_gaps": self.timeline.reanchored_gaps,
             "skipped_frames": self.skipped,
             "resubscribed": self.resubscribed,
+            "clamped_canvas": self.clamped_canvas,
+            "absurd_poses": self.absurd_poses,
+            "bad_models": self.bad_models,
+            "bad_model_headers": self.bad_model_headers,
+            "model_fetch_errors": self.model_fetch_errors,
         }
         out.update({k: v for k, v in r.stats.items() if k not in out})
         return out
@@ -222,13 +420,16 @@ class Player:
 
     def feed(self, frames: list[bytes], arrival: float, start: float) -> None:
         """One message into the receiver and the timeline (arrival on the player's clock)."""
-        header_before = self.receiver.header
+        header_before, job_before = self.receiver.header, self._job
         if self.first_message_s is None:
             self.first_message_s = round((arrival - start) / self.speed, 4)
-        for got in self.receiver.handle(frames, arrival):
+        received = self.receiver.handle(frames, arrival)
+        if self._job is not None and self._job is not job_before:
+            self._job.message = list(frames)       # this HEADER started a model job: kept for later
+        for got in received:
             if self.first_decoded_s is None:
                 self.first_decoded_s = (arrival - start) / self.speed
-            if got.session not in self._sessions_seen:
+            if got.session not in self._sessions_seen and len(self._sessions_seen) < MAX_SESSIONS:
                 self._sessions_seen.add(got.session)
                 self.session_first_s.append(round((arrival - start) / self.speed, 4))
                 self.session_first_wall.append(round(time.time(), 4))
@@ -246,6 +447,7 @@ class Player:
             self.concealed += 1
         elif sample.newest_send_us is not None:
             self.latencies_ms.append((wall_us - sample.newest_send_us) / 1e3)
+            self._recent_latencies.append(self.latencies_ms[-1])
         if not math.isnan(sample.due):
             self.lateness_ms.append(abs(now - sample.due) / self.speed * 1e3)
         if self.first_frame_s is None:
@@ -268,7 +470,7 @@ class Player:
 
     def _subscribe(self) -> zmq.Socket:
         sub = configure(self.ctx.socket(zmq.SUB), self.curve, server=False, max_frame=MAX_BROADCAST_FRAME)
-        sub.setsockopt(zmq.RCVHWM, 10000)
+        sub.setsockopt(zmq.RCVHWM, RCVHWM)
         sub.setsockopt(zmq.SUBSCRIBE, wire.TOPIC)
         connect(sub, self.endpoint)
         return sub
@@ -276,8 +478,18 @@ class Player:
     def _clock(self) -> float:
         return time.monotonic() * self.speed
 
+    def _due(self, last_due: float | None) -> float | None:
+        due = self.timeline.due_time()
+        if due is None and self.timeline.last_vector is not None and last_due is not None:
+            due = last_due + 1.0 / self.timeline.out_fps       # holding between sessions
+        return due
+
     def run(self, frames: int | None = None, timeout_s: float | None = None, stop=None) -> dict:
-        """Play until ``frames`` frames, the stream's END (played out), ``timeout_s`` or ``stop``."""
+        """Play until ``frames`` frames, the stream's END (played out), ``timeout_s`` or ``stop``.
+
+        Every wait is at most 50 ms and every frame emitted checks ``stop`` and the
+        timeout, so a set ``stop`` ends this within about 50 ms, whatever arrives.
+        """
         if self.model_path is not None and self._held is None:
             # The model the receiver holds is ready before it subscribes: joining costs
             # only the wait for the next HEADER and intra packet.
@@ -286,43 +498,58 @@ class Player:
             self._warm(self._held)
         sub = self._subscribe()
         last_message = time.monotonic()
-        start = self._clock()
+        start = self._start = self._clock()
         real_start = time.monotonic()
         last_due = None
+
+        def stopped() -> bool:
+            return (stop is not None and stop.is_set()) or \
+                (timeout_s is not None and time.monotonic() - real_start > timeout_s)
+
         try:
-            while True:
-                if stop is not None and stop.is_set():
-                    break
-                if timeout_s is not None and time.monotonic() - real_start > timeout_s:
-                    break
-                due = self.timeline.due_time()
-                if due is None and self.timeline.last_vector is not None and last_due is not None:
-                    due = last_due + 1.0 / self.timeline.out_fps       # holding between sessions
+            while not stopped():
+                due = self._due(last_due)
                 now = self._clock()
                 wait = 0.05 if due is None else min(0.05, max(0.0, (due - now) / self.speed))
-                if sub.poll(int(wait * 1000)):
+                job = self._job
+                if job is not None and time.monotonic() - job.started < MODEL_WAIT_S:
+                    # A model on its way: leave the socket unread (the packets after its
+                    # HEADER wait there), but keep the clock, the display and stop.
+                    if job.done.wait(wait):
+                        self._finish_job()
                     last_message = time.monotonic()
-                    while True:
+                elif sub.poll(int(wait * 1000)):
+                    last_message = time.monotonic()
+                    for _ in range(RCVHWM):                # then emit, and check stop
                         try:
                             msg = sub.recv_multipart(zmq.NOBLOCK, copy=True)
                         except zmq.Again:
                             break
+                        job = self._job
+                        if job is not None:
+                            job.read_since = True
                         self.feed(msg, self._clock(), start)
+                        if job is None and self._job is not None:
+                            break                          # a model job began: read no further
                 elif time.monotonic() - last_message > self.resubscribe_s:
                     sub.close(0)
                     sub = self._subscribe()
                     self.resubscribed += 1
                     last_message = time.monotonic()
+                if self._job is not None and self._job.done.is_set():
+                    self._finish_job()
                 now = self._clock()
-                due = self.timeline.due_time()
-                if due is None and self.timeline.last_vector is not None and last_due is not None:
-                    due = last_due + 1.0 / self.timeline.out_fps
-                while due is not None and due <= now:
+                due = self._due(last_due)
+                while due is not None and due <= now and not stopped():
                     now = self._clock()
+                    late = now - due
                     if self.skip_late is not None and self.rendered and \
-                            now - due > self.skip_late / self.timeline.out_fps:
-                        self.timeline.skip()
-                        self.skipped += 1
+                            late > self.skip_late / self.timeline.out_fps:
+                        # Every frame due more than skip_late periods ago, passed over at once.
+                        n = max(1, math.ceil(late * self.timeline.out_fps - self.skip_late))
+                        self.timeline.skip(n)
+                        self.skipped += n
+                        due += (n - 1) / self.timeline.out_fps
                     else:
                         self.emit(start, now)
                     last_due = due
@@ -331,10 +558,14 @@ class Player:
                     due = self.timeline.due_time()
                     if due is None:
                         due = last_due + 1.0 / self.timeline.out_fps
-                if self.receiver.ended and self.timeline.anchor is not None and \
+                # The END of the session on display (an END of another session ends nothing here).
+                if self.receiver.ended and self.receiver.session == self.timeline.session and \
+                        self.timeline.anchor is not None and \
                         self.timeline.last_pts is not None and \
                         self.timeline._stream_time(self.timeline.next_index) > self.timeline.last_pts:
                     break
             return self.summary()
         finally:
             sub.close(0)
+            if self._job is not None:
+                self._job.cancel.set()          # a daemon thread: it ends at its next chunk

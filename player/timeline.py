@@ -20,6 +20,15 @@ gets the known frames nearest on each side, so a lost packet is filled from its
 neighbours once the next one has arrived (within the jitter buffer's delay), or,
 if nothing after ``s`` has arrived, extrapolated at most ``max_extrapolate``
 frames beyond the last decoded one and held there.
+
+Limits (spec/wire.md, "Limits"). A frame whose pts lies more than ``max_gap``
+(``MAX_PTS_GAP``, 250 frame periods) before or after the stream time now due is no
+jitter: it **re-anchors** the timeline at that frame, as a new session does (the
+frames held are dropped, output frames continue without a jump in ``k``, the
+frames in the gap are never emitted), counted in ``reanchored_gaps``. So one
+packet whose pts jumps by 2**34 moves the display to it instead of leaving
+2**34 frames due at once; and the anchor, which a frame arriving early moves
+earlier, can move by at most ``max_gap`` frame periods plus the delay.
 """
 
 from __future__ import annotations
@@ -34,6 +43,8 @@ from facecast.params import FrameParams
 __all__ = ["Timeline", "Sample"]
 
 _EPS = 1e-6
+
+MAX_PTS_GAP = 250       # frame periods (10 s at 25 fps): a larger pts jump re-anchors
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,13 +69,15 @@ class Timeline:
     """Decoded frames of the current session, and the display clock over them."""
 
     def __init__(self, interpolator, rate: float, out_fps: float | None = None,
-                 jitter_frames: int = 3, max_extrapolate: float = 2.0, keep_frames: int = 32):
+                 jitter_frames: int = 3, max_extrapolate: float = 2.0, keep_frames: int = 32,
+                 max_gap: int = MAX_PTS_GAP):
         self.interp = interpolator
         self.rate = float(rate)
         self.out_fps = float(out_fps or rate)
         self.delay = jitter_frames / self.rate
         self.max_extrapolate = max_extrapolate
         self.keep = keep_frames
+        self.max_gap = max(int(max_gap), keep_frames)
         self.frames: dict[int, tuple[np.ndarray, int, tuple]] = {}   # pts -> (vector, send_us, segments)
         self.session: int | None = None
         self.anchor: tuple[float, int, int] | None = None      # (arrival, p0, k0)
@@ -73,6 +86,7 @@ class Timeline:
         self.last_segments: tuple = ()
         self.last_pts: int | None = None
         self.reanchored = 0
+        self.reanchored_gaps = 0       # pts jumps of more than max_gap: the timeline re-anchored
 
     def set_rate(self, rate: float, out_fps: float | None, jitter_frames: int) -> None:
         self.rate = float(rate)
@@ -89,6 +103,13 @@ class Timeline:
             self.last_pts = None
         if self.frames and len(next(iter(self.frames.values()))[0]) != len(vector):
             self.frames.clear()                         # a new header changed n_c mid-session
+        if self.anchor is not None and abs(pts - self._stream_time(self.next_index)) > self.max_gap:
+            # Not jitter: a jump of the stream's clock (or a hostile pts). Start again at this
+            # frame, as a new session does, without emitting the frames in between.
+            self.frames.clear()
+            self.anchor = None
+            self.last_pts = None
+            self.reanchored_gaps += 1
         if self.anchor is None:
             self.anchor = (arrival, pts, self.next_index)
         else:
@@ -150,10 +171,10 @@ class Timeline:
         at = [p for p in self.frames if p <= s + _EPS]
         return self.frames[max(at)][2] if at else ()
 
-    def skip(self) -> None:
-        """Pass over the next output frame without showing it (the display fell behind)."""
+    def skip(self, n: int = 1) -> None:
+        """Pass over the next ``n`` output frames without showing them (the display fell behind)."""
         if self.anchor is not None or self.last_vector is not None:
-            self.next_index += 1
+            self.next_index += max(int(n), 0)
 
     def sample(self, s: float) -> tuple[np.ndarray, bool, int | None]:
         """(vector at stream time s, concealed?, send time of the newest frame used)."""
