@@ -51,6 +51,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 from pathlib import Path
 
+from facecast.http import BoundedServer
 from facecast.perceptual import store
 from facecast.perceptual.movies import PerceptualError
 
@@ -438,49 +439,13 @@ _BUSY_REPLY = (b"HTTP/1.0 503 Service Unavailable\r\nContent-Type: application/j
                + _BUSY)
 
 
-class StudyServer(ThreadingHTTPServer):
-    """``ThreadingHTTPServer`` that serves at most ``MAX_CONNECTIONS`` at once, logs an
-    error as one line, and counts refused requests in ``stats``."""
-
-    daemon_threads = True
+class StudyServer(BoundedServer):
+    """A ``BoundedServer`` of at most ``MAX_CONNECTIONS``, logging an error as one line and
+    counting refused requests in ``stats``."""
 
     def __init__(self, address, handler):
-        self.stats = {"refused": 0, "timed_out": 0, "dropped": 0, "failed": 0, "busy": 0}
-        self._stats_lock = threading.Lock()
-        self._slots = threading.BoundedSemaphore(MAX_CONNECTIONS)
-        super().__init__(address, handler)
-
-    def count(self, what: str) -> None:
-        with self._stats_lock:
-            self.stats[what] = self.stats.get(what, 0) + 1
-
-    def process_request(self, request, client_address):
-        if not self._slots.acquire(blocking=False):
-            self.count("busy")
-            try:
-                request.settimeout(0.5)
-                request.sendall(_BUSY_REPLY)
-            except OSError:
-                pass
-            self.shutdown_request(request)
-            return
-        try:
-            super().process_request(request, client_address)
-        except BaseException:
-            self._slots.release()
-            raise
-
-    def process_request_thread(self, request, client_address):
-        try:
-            super().process_request_thread(request, client_address)
-        finally:
-            self._slots.release()
-
-    def handle_error(self, request, client_address):
-        exc = sys.exc_info()[1]
-        self.count("failed")
-        _log(f"connection from {client_address[0] if client_address else '-'}: "
-             f"{type(exc).__name__}: {exc}")
+        super().__init__(address, handler, MAX_CONNECTIONS, _BUSY_REPLY, _log)
+        self.stats.update({"refused": 0, "timed_out": 0, "dropped": 0})
 
 
 def make_server(study: Study, port: int, host: str = "127.0.0.1") -> ThreadingHTTPServer:

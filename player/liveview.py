@@ -25,11 +25,12 @@ import socket
 import sys
 import threading
 import time
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 
 import cv2
 import numpy as np
 
+from facecast.http import BoundedServer
 from facecast.errors import FacecastError
 
 __all__ = ["LiveView", "LiveViewError", "REQUEST_TIMEOUT", "REQUEST_DEADLINE", "MAX_CONNECTIONS",
@@ -112,6 +113,128 @@ class _DeadlineReader(io.RawIOBase):
         return self._sock.recv_into(buffer)
 
 
+class _Handler(BaseHTTPRequestHandler):
+    """One request to the live view (``self.server.view`` is the LiveView)."""
+
+    server_version = "facecast-liveview/1"
+    # an unparsable request line is answered with a status line, not as HTTP/0.9
+    default_request_version = "HTTP/1.0"
+    timeout = REQUEST_TIMEOUT
+
+    def log_message(self, *args):      # keep the player's stderr for the player
+        pass
+
+    def setup(self):
+        super().setup()
+        self.rfile.close()
+        self.rfile = io.BufferedReader(_DeadlineReader(
+            self.connection, time.monotonic() + REQUEST_DEADLINE, REQUEST_TIMEOUT))
+        self._head = False
+
+    def handle(self):
+        try:
+            super().handle()
+        except (OSError, ValueError):   # the client went away, stalled or sent nonsense
+            self.close_connection = True
+        except Exception as exc:  # noqa: BLE001 - the last resort: one line, never a traceback
+            self.close_connection = True
+            _log(f"{type(exc).__name__} on {(getattr(self, 'path', '') or '-')[:100]!r}: {exc}")
+
+    def finish(self):
+        try:
+            super().finish()
+        except OSError:
+            pass
+
+    def send_response(self, code, message=None):
+        self.connection.settimeout(REQUEST_TIMEOUT)    # the reader may have shortened it
+        super().send_response(code, message)
+
+    def send_response_only(self, code, message=None):
+        # Every answer has a status line and headers, even to a request line that
+        # says HTTP/0.9 (http.server would send a bare body).
+        if self.request_version == "HTTP/0.9":
+            self.request_version = "HTTP/1.0"
+        super().send_response_only(code, message)
+
+    def do_HEAD(self):
+        self._head = True
+        self.do_GET()
+
+    def do_GET(self):
+        path = self.path.split("?")[0]
+        if path not in PATHS:
+            self._send(404, "text/plain", b"not found")
+        elif path in ("/", "/index.html"):
+            self._send(200, "text/html; charset=utf-8", PAGE.encode())
+        elif path == "/state.json":
+            with self.server.view._cond:
+                body = json.dumps(self.server.view._state).encode()
+            self._send(200, "application/json", body)
+        elif path == "/frame.jpg":
+            with self.server.view._cond:
+                jpeg = self.server.view._jpeg
+            if jpeg is None:
+                self._send(503, "text/plain", b"no frame yet")
+            else:
+                self._send(200, "image/jpeg", jpeg)
+        elif self._head:
+            self._send(200, f"multipart/x-mixed-replace; boundary={BOUNDARY}", b"")
+        elif not self.server.view._streams.acquire(blocking=False):
+            self._send(503, "text/plain", b"too many live streams\n")
+        else:
+            try:
+                self._stream()
+            finally:
+                self.server.view._streams.release()
+
+    def _send(self, code, kind, body):
+        self.close_connection = True
+        self.send_response(code)
+        self.send_header("Content-Type", kind)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "no-store")
+        self.send_header("Connection", "close")
+        self.end_headers()
+        if not self._head:
+            self.wfile.write(body)
+
+    def _gone(self) -> bool:
+        """The client closed its side (a viewer that left while no frame came)."""
+        try:
+            if not select.select([self.connection], [], [], 0)[0]:
+                return False
+            return self.connection.recv(1, socket.MSG_PEEK) == b""
+        except (OSError, ValueError):
+            return True
+
+    def _stream(self):
+        self.close_connection = True
+        self.send_response(200)
+        self.send_header("Content-Type", f"multipart/x-mixed-replace; boundary={BOUNDARY}")
+        self.send_header("Cache-Control", "no-store")
+        self.end_headers()
+        seen = -1
+        try:
+            while True:
+                with self.server.view._cond:
+                    self.server.view._cond.wait_for(lambda: self.server.view._serial != seen or self.server.view._closed, timeout=1.0)
+                    if self.server.view._closed:
+                        return
+                    fresh = self.server.view._serial != seen and self.server.view._jpeg is not None
+                    if fresh:
+                        seen, jpeg = self.server.view._serial, self.server.view._jpeg
+                if not fresh:
+                    if self._gone():             # no frame to send: has the client left?
+                        return
+                    continue
+                self.wfile.write(f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\n"
+                                 f"Content-Length: {len(jpeg)}\r\n\r\n".encode() + jpeg + b"\r\n")
+                self.wfile.flush()
+        except (BrokenPipeError, ConnectionResetError, OSError):
+            return
+
+
 class LiveView:
     """An HTTP server on 127.0.0.1:``port`` (0: any free port; see ``.port``).
 
@@ -127,162 +250,13 @@ class LiveView:
         self.quality = quality
         self._slots = threading.BoundedSemaphore(MAX_CONNECTIONS)
         self._streams = threading.BoundedSemaphore(MAX_STREAMS)
-        view = self
-
-        class Handler(BaseHTTPRequestHandler):
-            server_version = "facecast-liveview/1"
-            # an unparsable request line is answered with a status line, not as HTTP/0.9
-            default_request_version = "HTTP/1.0"
-            timeout = REQUEST_TIMEOUT
-
-            def log_message(self, *args):      # keep the player's stderr for the player
-                pass
-
-            def setup(self):
-                super().setup()
-                self.rfile.close()
-                self.rfile = io.BufferedReader(_DeadlineReader(
-                    self.connection, time.monotonic() + REQUEST_DEADLINE, REQUEST_TIMEOUT))
-                self._head = False
-
-            def handle(self):
-                try:
-                    super().handle()
-                except (OSError, ValueError):   # the client went away, stalled or sent nonsense
-                    self.close_connection = True
-                except Exception as exc:  # noqa: BLE001 - the last resort: one line, never a traceback
-                    self.close_connection = True
-                    _log(f"{type(exc).__name__} on {(getattr(self, 'path', '') or '-')[:100]!r}: {exc}")
-
-            def finish(self):
-                try:
-                    super().finish()
-                except OSError:
-                    pass
-
-            def send_response(self, code, message=None):
-                self.connection.settimeout(REQUEST_TIMEOUT)    # the reader may have shortened it
-                super().send_response(code, message)
-
-            def send_response_only(self, code, message=None):
-                # Every answer has a status line and headers, even to a request line that
-                # says HTTP/0.9 (http.server would send a bare body).
-                if self.request_version == "HTTP/0.9":
-                    self.request_version = "HTTP/1.0"
-                super().send_response_only(code, message)
-
-            def do_HEAD(self):
-                self._head = True
-                self.do_GET()
-
-            def do_GET(self):
-                path = self.path.split("?")[0]
-                if path not in PATHS:
-                    self._send(404, "text/plain", b"not found")
-                elif path in ("/", "/index.html"):
-                    self._send(200, "text/html; charset=utf-8", PAGE.encode())
-                elif path == "/state.json":
-                    with view._cond:
-                        body = json.dumps(view._state).encode()
-                    self._send(200, "application/json", body)
-                elif path == "/frame.jpg":
-                    with view._cond:
-                        jpeg = view._jpeg
-                    if jpeg is None:
-                        self._send(503, "text/plain", b"no frame yet")
-                    else:
-                        self._send(200, "image/jpeg", jpeg)
-                elif self._head:
-                    self._send(200, f"multipart/x-mixed-replace; boundary={BOUNDARY}", b"")
-                elif not view._streams.acquire(blocking=False):
-                    self._send(503, "text/plain", b"too many live streams\n")
-                else:
-                    try:
-                        self._stream()
-                    finally:
-                        view._streams.release()
-
-            def _send(self, code, kind, body):
-                self.close_connection = True
-                self.send_response(code)
-                self.send_header("Content-Type", kind)
-                self.send_header("Content-Length", str(len(body)))
-                self.send_header("Cache-Control", "no-store")
-                self.send_header("Connection", "close")
-                self.end_headers()
-                if not self._head:
-                    self.wfile.write(body)
-
-            def _gone(self) -> bool:
-                """The client closed its side (a viewer that left while no frame came)."""
-                try:
-                    if not select.select([self.connection], [], [], 0)[0]:
-                        return False
-                    return self.connection.recv(1, socket.MSG_PEEK) == b""
-                except (OSError, ValueError):
-                    return True
-
-            def _stream(self):
-                self.close_connection = True
-                self.send_response(200)
-                self.send_header("Content-Type", f"multipart/x-mixed-replace; boundary={BOUNDARY}")
-                self.send_header("Cache-Control", "no-store")
-                self.end_headers()
-                seen = -1
-                try:
-                    while True:
-                        with view._cond:
-                            view._cond.wait_for(lambda: view._serial != seen or view._closed, timeout=1.0)
-                            if view._closed:
-                                return
-                            fresh = view._serial != seen and view._jpeg is not None
-                            if fresh:
-                                seen, jpeg = view._serial, view._jpeg
-                        if not fresh:
-                            if self._gone():             # no frame to send: has the client left?
-                                return
-                            continue
-                        self.wfile.write(f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\n"
-                                         f"Content-Length: {len(jpeg)}\r\n\r\n".encode() + jpeg + b"\r\n")
-                        self.wfile.flush()
-                except (BrokenPipeError, ConnectionResetError, OSError):
-                    return
-
-        class Server(ThreadingHTTPServer):
-            daemon_threads = True
-            allow_reuse_address = True
-
-            def process_request(self, request, client_address):
-                if not view._slots.acquire(blocking=False):
-                    try:
-                        request.settimeout(0.5)
-                        request.sendall(_BUSY)
-                    except OSError:
-                        pass
-                    self.shutdown_request(request)
-                    return
-                try:
-                    super().process_request(request, client_address)
-                except BaseException:
-                    view._slots.release()
-                    raise
-
-            def process_request_thread(self, request, client_address):
-                try:
-                    super().process_request_thread(request, client_address)
-                finally:
-                    view._slots.release()
-
-            def handle_error(self, request, client_address):      # one line, never a traceback
-                exc = sys.exc_info()[1]
-                if not isinstance(exc, OSError):
-                    _log(f"{type(exc).__name__}: {exc}")
-
         try:
-            self._server = Server(("127.0.0.1", port), Handler)
+            self._server = BoundedServer(("127.0.0.1", port), _Handler, MAX_CONNECTIONS, _BUSY, _log,
+                                         log_os_errors=False)
         except OSError as exc:
             label = label or f"--view {port}"
             raise LiveViewError(f"{label}: cannot listen on 127.0.0.1:{port}: {exc.strerror or exc}") from None
+        self._server.view = self
         self.port = self._server.server_address[1]
         self.url = f"http://127.0.0.1:{self.port}/"
         self._thread = threading.Thread(target=self._server.serve_forever, name="facecast-liveview",
