@@ -484,6 +484,70 @@ class Player:
             due = last_due + 1.0 / self.timeline.out_fps       # holding between sessions
         return due
 
+    def _read(self, sub, wait: float, last_message: float, start: float):
+        """Wait up to ``wait`` s for messages and feed them (or for a model on its way);
+        reopen the socket after ``resubscribe_s`` of silence. (sub, last_message)."""
+        job = self._job
+        if job is not None and time.monotonic() - job.started < MODEL_WAIT_S:
+            # A model on its way: leave the socket unread (the packets after its
+            # HEADER wait there), but keep the clock, the display and stop.
+            if job.done.wait(wait):
+                self._finish_job()
+            last_message = time.monotonic()
+        elif sub.poll(int(wait * 1000)):
+            last_message = time.monotonic()
+            for _ in range(RCVHWM):                # then emit, and check stop
+                try:
+                    msg = sub.recv_multipart(zmq.NOBLOCK, copy=True)
+                except zmq.Again:
+                    break
+                job = self._job
+                if job is not None:
+                    job.read_since = True
+                self.feed(msg, self._clock(), start)
+                if job is None and self._job is not None:
+                    break                          # a model job began: read no further
+        elif time.monotonic() - last_message > self.resubscribe_s:
+            sub.close(0)
+            sub = self._subscribe()
+            self.resubscribed += 1
+            last_message = time.monotonic()
+        if self._job is not None and self._job.done.is_set():
+            self._finish_job()
+        return sub, last_message
+
+    def _emit_due(self, start: float, last_due, stopped, frames: int | None):
+        """Emit every output frame now due (passing over those too late to show);
+        (last due time, whether ``frames`` frames have been shown)."""
+        now = self._clock()
+        due = self._due(last_due)
+        while due is not None and due <= now and not stopped():
+            now = self._clock()
+            late = now - due
+            if self.skip_late is not None and self.rendered and \
+                    late > self.skip_late / self.timeline.out_fps:
+                # Every frame due more than skip_late periods ago, passed over at once.
+                n = max(1, math.ceil(late * self.timeline.out_fps - self.skip_late))
+                self.timeline.skip(n)
+                self.skipped += n
+                due += (n - 1) / self.timeline.out_fps
+            else:
+                self.emit(start, now)
+            last_due = due
+            if frames is not None and self.rendered >= frames:
+                return last_due, True
+            due = self.timeline.due_time()
+            if due is None:
+                due = last_due + 1.0 / self.timeline.out_fps
+        return last_due, False
+
+    def _played_out(self) -> bool:
+        """The END of the session on display has come and its last frame has been shown
+        (an END of another session ends nothing here)."""
+        tl = self.timeline
+        return (self.receiver.ended and self.receiver.session == tl.session and tl.anchor is not None
+                and tl.last_pts is not None and tl.stream_time(tl.next_index) > tl.last_pts)
+
     def run(self, frames: int | None = None, timeout_s: float | None = None, stop=None) -> dict:
         """Play until ``frames`` frames, the stream's END (played out), ``timeout_s`` or ``stop``.
 
@@ -509,60 +573,12 @@ class Player:
         try:
             while not stopped():
                 due = self._due(last_due)
-                now = self._clock()
-                wait = 0.05 if due is None else min(0.05, max(0.0, (due - now) / self.speed))
-                job = self._job
-                if job is not None and time.monotonic() - job.started < MODEL_WAIT_S:
-                    # A model on its way: leave the socket unread (the packets after its
-                    # HEADER wait there), but keep the clock, the display and stop.
-                    if job.done.wait(wait):
-                        self._finish_job()
-                    last_message = time.monotonic()
-                elif sub.poll(int(wait * 1000)):
-                    last_message = time.monotonic()
-                    for _ in range(RCVHWM):                # then emit, and check stop
-                        try:
-                            msg = sub.recv_multipart(zmq.NOBLOCK, copy=True)
-                        except zmq.Again:
-                            break
-                        job = self._job
-                        if job is not None:
-                            job.read_since = True
-                        self.feed(msg, self._clock(), start)
-                        if job is None and self._job is not None:
-                            break                          # a model job began: read no further
-                elif time.monotonic() - last_message > self.resubscribe_s:
-                    sub.close(0)
-                    sub = self._subscribe()
-                    self.resubscribed += 1
-                    last_message = time.monotonic()
-                if self._job is not None and self._job.done.is_set():
-                    self._finish_job()
-                now = self._clock()
-                due = self._due(last_due)
-                while due is not None and due <= now and not stopped():
-                    now = self._clock()
-                    late = now - due
-                    if self.skip_late is not None and self.rendered and \
-                            late > self.skip_late / self.timeline.out_fps:
-                        # Every frame due more than skip_late periods ago, passed over at once.
-                        n = max(1, math.ceil(late * self.timeline.out_fps - self.skip_late))
-                        self.timeline.skip(n)
-                        self.skipped += n
-                        due += (n - 1) / self.timeline.out_fps
-                    else:
-                        self.emit(start, now)
-                    last_due = due
-                    if frames is not None and self.rendered >= frames:
-                        return self.summary()
-                    due = self.timeline.due_time()
-                    if due is None:
-                        due = last_due + 1.0 / self.timeline.out_fps
-                # The END of the session on display (an END of another session ends nothing here).
-                if self.receiver.ended and self.receiver.session == self.timeline.session and \
-                        self.timeline.anchor is not None and \
-                        self.timeline.last_pts is not None and \
-                        self.timeline._stream_time(self.timeline.next_index) > self.timeline.last_pts:
+                wait = 0.05 if due is None else min(0.05, max(0.0, (due - self._clock()) / self.speed))
+                sub, last_message = self._read(sub, wait, last_message, start)
+                last_due, enough = self._emit_due(start, last_due, stopped, frames)
+                if enough:
+                    return self.summary()
+                if self._played_out():
                     break
             return self.summary()
         finally:

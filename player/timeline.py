@@ -103,7 +103,7 @@ class Timeline:
             self.last_pts = None
         if self.frames and len(next(iter(self.frames.values()))[0]) != len(vector):
             self.frames.clear()                         # a new header changed n_c mid-session
-        if self.anchor is not None and abs(pts - self._stream_time(self.next_index)) > self.max_gap:
+        if self.anchor is not None and abs(pts - self.stream_time(self.next_index)) > self.max_gap:
             # Not jitter: a jump of the stream's clock (or a hostile pts). Start again at this
             # frame, as a new session does, without emitting the frames in between.
             self.frames.clear()
@@ -113,7 +113,7 @@ class Timeline:
         if self.anchor is None:
             self.anchor = (arrival, pts, self.next_index)
         else:
-            if pts < self._stream_time(self.next_index) - self.keep:
+            if pts < self.stream_time(self.next_index) - self.keep:
                 return                                  # hopelessly late
             # A frame that arrives earlier, against the stream clock, than the anchor says
             # frames arrive: the anchor was set by a delayed frame (a backlog after the
@@ -127,7 +127,7 @@ class Timeline:
         self.frames[pts] = (vector, send_us, tuple(frame.segments))
         self.last_pts = pts if self.last_pts is None else max(self.last_pts, pts)
         if len(self.frames) > 2 * self.keep:
-            horizon = self._stream_time(self.next_index) - self.keep
+            horizon = self.stream_time(self.next_index) - self.keep
             for p in [p for p in self.frames if p < horizon]:
                 del self.frames[p]
 
@@ -135,7 +135,8 @@ class Timeline:
     def started(self) -> bool:
         return self.anchor is not None or self.last_vector is not None
 
-    def _stream_time(self, k: int) -> float:
+    def stream_time(self, k: int) -> float:
+        """The stream time (in stream frames) that output frame ``k`` shows."""
         arrival, p0, k0 = self.anchor
         return p0 + (k - k0) * self.rate / self.out_fps
 
@@ -158,7 +159,7 @@ class Timeline:
             self.next_index += 1
             return sample
         k = self.next_index
-        s = self._stream_time(k)
+        s = self.stream_time(k)
         vector, concealed, newest = self.sample(s)
         self.next_index += 1
         self.last_vector = vector
