@@ -44,7 +44,7 @@ def cmd_encode(args) -> int:
                          "mean); encode a corpus clip (--clip), whose frames give the weights, "
                          "or use a whole-face model")
     if args.save_params:
-        write_params(args.save_params, seq)
+        write_params(args.save_params, seq, model_id=model.model_id)
     if segments and item is None:
         print(f"facecast: warning: {args.input}: a parameter file carries no segment weights; "
               "the segments are sent closed (encode a corpus clip to send them)", file=sys.stderr)

@@ -117,7 +117,7 @@ def cmd_say(args) -> int:
     c, choice = synthesise(index, targets, base=index.background_level())
     pose = np.tile(inv.background_pose, (len(c), 1))
     if args.params:
-        write_params(args.params, Sequence(pose, c, rate=inv.fps))
+        write_params(args.params, Sequence(pose, c, rate=inv.fps), model_id=model.model_id)
     if args.output:
         if face is None:
             frames = (model.renderer.render(pose[k], c[k], inv.background) for k in range(len(c)))

@@ -14,6 +14,8 @@ facecast and without pickle) holding, for n frames:
 ``pts``      (n,) int      frame numbers at that rate, strictly increasing (optional; default 0..n-1)
 ``quality``  (n,) float    fit quality in [0, 1], higher is better (optional; the tracker writes it)
 ``landmarks``(n, 68, 2) float  image-space landmarks of the fit (optional; the tracker writes it)
+``model_id`` () str        the id of the model the parameters are for (32 hex digits; every facecast
+                           writer records it, and the encoder refuses a file for another model)
 
 Readers ignore arrays they do not know, so writers may add more.
 """
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from fractions import Fraction
+import re
 from pathlib import Path
 
 import numpy as np
@@ -99,11 +102,12 @@ class ParamFile:
     sequence: Sequence
     quality: np.ndarray | None = None
     landmarks: np.ndarray | None = None
+    model_id: str | None = None       # the model they are for (None: a file that does not say)
 
 
 def write_params(path, seq: Sequence, quality: np.ndarray | None = None,
-                 landmarks: np.ndarray | None = None) -> None:
-    """Write ``seq`` (pose, c, pts at its rate) as a parameter file."""
+                 landmarks: np.ndarray | None = None, model_id: str | None = None) -> None:
+    """Write ``seq`` (pose, c, pts at its rate) as a parameter file for model ``model_id``."""
     fps = Fraction(seq.rate)
     pts = np.arange(len(seq.pose)) if seq.pts is None else seq.pts
     arrays = dict(pose=np.asarray(seq.pose, np.float64), c=np.asarray(seq.c, np.float64),
@@ -113,6 +117,8 @@ def write_params(path, seq: Sequence, quality: np.ndarray | None = None,
         arrays["quality"] = np.asarray(quality, np.float64)
     if landmarks is not None:
         arrays["landmarks"] = np.asarray(landmarks, np.float64)
+    if model_id:                        # a model never saved has no id to record
+        arrays["model_id"] = np.array(str(model_id))
     # np.savez appends ".npz" to names without it; write to an open file so the name is kept.
     with open(path, "wb") as f:
         np.savez(f, **arrays)
@@ -164,11 +170,25 @@ def load_params(path) -> ParamFile:
                                   or landmarks.shape[2] != 2 or landmarks.dtype.kind != "f"):
         raise ParamFileError(f"{path}: landmarks must be ({n}, points, 2) float, is "
                              f"{landmarks.shape} {landmarks.dtype}")
+    model_id = arrays.get("model_id")
+    if model_id is not None:
+        if model_id.shape != () or model_id.dtype.kind != "U" or \
+                not re.fullmatch(r"[0-9a-f]{32}", str(model_id)):
+            raise ParamFileError(f"{path}: model_id must be 32 hex digits, is {model_id!r}"[:200])
+        model_id = str(model_id)
     seq = Sequence(pose.astype(np.float64), c.astype(np.float64), pts.astype(np.int64), rate=rate)
     return ParamFile(seq, None if quality is None else quality.astype(np.float64),
-                     None if landmarks is None else landmarks.astype(np.float64))
+                     None if landmarks is None else landmarks.astype(np.float64), model_id)
 
 
-def read_params(path) -> Sequence:
-    """The parameters of a parameter file, every array checked."""
-    return load_params(path).sequence
+def check_params_fit(path, params: ParamFile, model) -> Sequence:
+    """The parameters of ``params`` if they are for ``model``: a file recording another
+    model's id, or holding more or fewer c than the model has, is an error naming both."""
+    if params.model_id is not None and params.model_id != model.model_id:
+        raise ParamFileError(f"{path}: parameters for model {params.model_id}, not for "
+                             f"{model.model_id}; track or synthesise again with this model")
+    t = params.sequence.c.shape[1]
+    if t != model.t_combined:
+        raise ParamFileError(f"{path}: {t} components per frame, the model has {model.t_combined}: "
+                             "the file is for another model")
+    return params.sequence

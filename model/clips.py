@@ -15,7 +15,7 @@ import numpy as np
 from facecast.corpus.reader import (Clip, Corpus, iter_labelled_frames, open_corpus, read_landmarks,
                                     video_rate)
 from facecast.model.combined import Model, project
-from facecast.params import ParamFileError, Sequence, read_params
+from facecast.params import ParamFileError, Sequence, check_params_fit, load_params
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,4 +58,4 @@ def input_params(model, path: Path, clip_name: str | None) -> tuple[Sequence, st
         if not items:
             raise ParamFileError(f"{clip.landmarks}: no frame with landmarks to encode")
         return items[0].sequence, clip.name, items[0]
-    return read_params(path), path.stem, None
+    return check_params_fit(path, load_params(path), model), path.stem, None

@@ -511,3 +511,54 @@ def test_the_helper_leaves_nothing_behind_and_keeps_the_old_file_on_failure(tmp_
     assert target.read_bytes() == b"old" and sorted(os.listdir(tmp_path)) == ["t.bin"]
     write_bytes(target, b"new", mode=0o600)
     assert target.read_bytes() == b"new" and target.stat().st_mode & 0o777 == 0o600
+
+
+# ---------------------------------------------------------------- parameter files name their model
+
+
+def _encode(args, capsys):
+    from cli_helpers import run_cli
+    return run_cli(["encode", *args], capsys)
+
+
+@pytest.fixture()
+def model_file(model, tmp_path):
+    from facecast.model.modelio import save_model
+    path = tmp_path / "talker.fcm"
+    save_model(model, path)
+    return path
+
+
+def test_a_parameter_file_records_its_model_and_another_model_refuses_it(model_file, tmp_path, capsys):
+    """Before: a file of 22 components with a 49-component model ended in an IndexError
+    traceback, and one of the right size for another model was encoded as garbage."""
+    from facecast.model.modelio import load_model
+    from facecast.params import Sequence, load_params, write_params
+
+    model = load_model(model_file)
+    t = model.t_combined
+    pose = np.tile([1.0, 0.0, 40.0, 40.0], (5, 1))
+    right = tmp_path / "right.npz"
+    write_params(right, Sequence(pose, np.zeros((5, t))), model_id=model.model_id)
+    assert load_params(right).model_id == model.model_id
+    code, _, err = _encode([model_file, right, "-o", tmp_path / "ok.fcs", "--kbps", "4"], capsys)
+    assert code == 0, err
+    other = tmp_path / "other.npz"
+    write_params(other, Sequence(pose, np.zeros((5, t))), model_id="0" * 32)
+    code, out, err = _encode([model_file, other, "-o", tmp_path / "x.fcs", "--kbps", "4"], capsys)
+    assert code == 2 and "0" * 32 in err and model.model_id in err and "Traceback" not in err
+    assert not (tmp_path / "x.fcs").exists()
+    short = tmp_path / "short.npz"
+    write_params(short, Sequence(pose, np.zeros((5, max(1, t - 3)))))      # says no model
+    code, out, err = _encode([model_file, short, "-o", tmp_path / "y.fcs", "--kbps", "4"], capsys)
+    assert code == 2 and f"the model has {t}" in err and "Traceback" not in err
+    assert err.count("\n") == 1 and not (tmp_path / "y.fcs").exists()
+
+
+def test_a_malformed_model_id_in_a_parameter_file_is_refused(tmp_path):
+    from facecast.params import ParamFileError, load_params
+    path = tmp_path / "bad.npz"
+    np.savez(path, pose=np.zeros((2, 4)), c=np.zeros((2, 3)), fps=np.array([25, 1]),
+             model_id=np.array("not an id"))
+    with pytest.raises(ParamFileError, match="model_id"):
+        load_params(path)

@@ -42,7 +42,8 @@ def write_tracked(path, model: Model, results: list[TrackedFrame], fps: Fraction
     c = np.stack([r.frame.c for r in results])
     quality = np.array([r.quality for r in results])
     landmarks = np.stack([r.landmarks for r in results])
-    write_params(path, Sequence(pose, c, rate=fps), quality=quality, landmarks=landmarks)
+    write_params(path, Sequence(pose, c, rate=fps), quality=quality, landmarks=landmarks,
+                 model_id=model.model_id)
 
 
 def track_video(model: Model, fitting: FittingModel, video, output,
