@@ -19,22 +19,24 @@ threads before and after, the stalled clients' fate, and whether a valid session
 works afterwards. Exit status 1 if the target (no timeout, no traceback, no leak, valid
 afterwards, every stalled client closed) is missed.
 
-    python benchmarks/bench_http_fuzz.py [--server perceptual] [--requests 10000] [--seed 0]
+    python benchmarks/bench_http_fuzz.py [--server perceptual|liveview] [--requests 10000] [--seed 0]
 
 Another server is added as a ``Target`` subclass in ``TARGETS``: it says how to start
 it (``command``; the port is read from its stderr by ``ready``), which requests are
 valid (``valid_requests``), which paths and POST fields to aim at, which secret files
 must never be served, how to check it still works (``check_alive``), and how long a
-stalled client may be kept (``stall_limits``). For the player's live view
-(``player/liveview.py``) that is a ``command`` running
+stalled client may be kept (``stall_limits``). ``LiveViewTarget`` (``--server liveview``) is
+the player's live view (``player/liveview.py``): a ``command`` running
 ``python -c "from facecast.player.liveview import LiveView; ..."`` that prints its port
-and sleeps, paths ``/``, ``/state.json``, ``/frame.jpg``, ``/stream.mjpg`` (a reply is
-counted once its status line arrives, so an endless stream is fine), no POST fields.
+and feeds it a stub frame 25 times a second, paths ``/``, ``/state.json``, ``/frame.jpg``,
+``/stream.mjpg`` (a reply is counted once its status line arrives, so an endless stream
+is fine), no POST fields.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import random
@@ -252,7 +254,69 @@ class PerceptualTarget(Target):
                 "deadline": getattr(server, "REQUEST_DEADLINE", 30.0)}
 
 
-TARGETS = {"perceptual": PerceptualTarget}
+class LiveViewTarget(Target):
+    """The player's live view (player/liveview.py) on port 0, fed by a stub frame source: a
+    64x80 frame whose colour changes, and a state map, 25 times a second."""
+
+    name = "liveview"
+    ready = re.compile(r"live view at http://127\.0\.0\.1:(\d+)/")
+    SOURCE = """
+import signal, sys, threading
+import numpy as np
+from facecast.player.liveview import LiveView
+view = LiveView(0, label="fuzz")
+stop = threading.Event()
+signal.signal(signal.SIGINT, lambda *a: stop.set())
+signal.signal(signal.SIGTERM, lambda *a: stop.set())
+print(f"live view at {view.url}", file=sys.stderr, flush=True)
+k = 0
+while not stop.is_set():
+    frame = np.zeros((64, 80, 3), np.uint8)
+    frame[..., k % 3] = (7 * k) % 256
+    view.update(frame, {"model": "fuzz", "state": "playing", "frames": k, "fps": 25.0})
+    k += 1
+    stop.wait(0.04)
+view.close()
+"""
+
+    def command(self) -> list[str]:
+        return [sys.executable, "-c", self.SOURCE]
+
+    def paths(self, rng: random.Random) -> list[str]:
+        return ["/", "/index.html", "/state.json", "/frame.jpg", "/stream.mjpg", "/state.json?x=1",
+                "/frame.jpg?" + "a" * rng.choice([1, 100, 5000]), "/favicon.ico", "/index.htm"]
+
+    def traversal(self, rng: random.Random) -> list[str]:
+        return ["/../../../../etc/passwd", "/..%2f..%2f..%2fetc%2fpasswd", "/frame.jpg/../../etc/passwd",
+                "//etc/passwd", "/%2e%2e/%2e%2e/etc/passwd", "/state.json/..", "/....//....//etc/passwd",
+                "/..\\..\\etc\\passwd", "/%00", "/index.html%00.jpg", "http://127.0.0.1/../etc/passwd",
+                "/" + "../" * 40 + "etc/passwd", "/proc/self/environ", "/liveview.py"]
+
+    def valid_requests(self, rng: random.Random) -> list[bytes]:
+        return [request("GET", "/"), request("GET", "/state.json"), request("GET", "/frame.jpg"),
+                request("GET", "/stream.mjpg"), request("HEAD", "/state.json"),
+                request("GET", "/index.html", version="HTTP/1.0")]
+
+    def check_alive(self) -> bool:
+        try:
+            ok = http(self.port, "GET", "/")[0] == 200
+            status, body = http(self.port, "GET", "/state.json")
+            ok &= status == 200 and json.loads(body)["state"] == "playing"
+            status, body = http(self.port, "GET", "/frame.jpg")
+            ok &= status == 200 and body[:2] == b"\xff\xd8"
+            got = exchange(self.port, request("GET", "/stream.mjpg"), 5.0)
+            ok &= got["status"] == 200 and b"--facecastframe" in got["raw"]
+            return bool(ok)
+        except (OSError, ValueError, KeyError, TypeError):
+            return False
+
+    def stall_limits(self) -> dict:
+        from facecast.player import liveview
+        return {"per_read": getattr(liveview, "REQUEST_TIMEOUT", 10.0),
+                "deadline": getattr(liveview, "REQUEST_DEADLINE", 30.0)}
+
+
+TARGETS = {"perceptual": PerceptualTarget, "liveview": LiveViewTarget}
 
 
 # ---------------------------------------------------------------- HTTP on raw sockets
@@ -519,51 +583,10 @@ def run(target: Target, args) -> int:
     before = target.status()
     limits = target.stall_limits()
     slow_limit = limits["deadline"] + 15
-    kinds = ["silent", "short_body", "partial_headers", "trickle"]
-    slow_results: list[dict] = []
-    slow_threads = [threading.Thread(target=lambda k=kinds[i % 4]: slow_results.append(
-        stalled(target.port, k, slow_limit)), daemon=True) for i in range(args.slow)]
-    for t in slow_threads:
-        t.start()
+    slow_threads, slow_results = _start_stalled_clients(target.port, args.slow, slow_limit)
 
-    outcomes, statuses, by_kind, leaks, times = Counter(), Counter(), Counter(), [], []
-    per_kind: dict[str, Counter] = {}
-    lock = threading.Lock()
-    counter = iter(range(args.requests))
     start = time.monotonic()
-
-    def worker():
-        while True:
-            with lock:
-                i = next(counter, None)
-            if i is None:
-                return
-            rng = random.Random(args.seed * 1_000_003 + i)
-            kind, data = generate(rng, target)
-            with lock:
-                per_kind.setdefault(kind, Counter())
-            try:
-                got = exchange(target.port, data, args.timeout)
-            except OSError as exc:                       # counted, never lost
-                got = {"outcome": "client_error", "status": None, "seconds": 0.0, "error": str(exc)}
-            leaked = any(s in got.get("raw", b"") for s in target.secrets)
-            with lock:
-                by_kind[kind] += 1
-                outcomes[got["outcome"]] += 1
-                per_kind[kind][got["outcome"]] += 1
-                if got["status"] is not None:
-                    statuses[str(got["status"])] += 1
-                times.append(got["seconds"])
-                if leaked and len(leaks) < 5:
-                    leaks.append({"kind": kind, "request": data[:120].decode("latin-1")})
-                elif leaked:
-                    leaks.append(None)
-
-    workers = [threading.Thread(target=worker) for _ in range(args.workers)]
-    for t in workers:
-        t.start()
-    for t in workers:
-        t.join()
+    tally = _fuzz(target, args)
     fuzz_seconds = time.monotonic() - start
     for t in slow_threads:
         t.join(slow_limit + 5)
@@ -571,6 +594,89 @@ def run(target: Target, args) -> int:
     time.sleep(0.5)
     after = target.status()
     err = target.stderr_report(skip)
+    result = _result(target, args, tally, fuzz_seconds, err, before, after, limits, slow_results, alive)
+    text = json.dumps(result)
+    print(text)
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / f"http-fuzz-{target.name}.json").write_text(text + "\n")
+    except OSError:
+        pass
+    return 0 if result["target_met"] else 1
+
+
+def _start_stalled_clients(port: int, n: int, limit: float) -> tuple[list[threading.Thread], list[dict]]:
+    """``n`` stalled clients (the four kinds in turn) beside the fuzz: (threads, results so far)."""
+    kinds = ["silent", "short_body", "partial_headers", "trickle"]
+    results: list[dict] = []
+    threads = [threading.Thread(target=lambda k=kinds[i % 4]: results.append(
+        stalled(port, k, limit)), daemon=True) for i in range(n)]
+    for t in threads:
+        t.start()
+    return threads, results
+
+
+@dataclasses.dataclass
+class _Tally:
+    """What the fuzzing clients saw, added to under ``lock``."""
+    outcomes: Counter = dataclasses.field(default_factory=Counter)
+    statuses: Counter = dataclasses.field(default_factory=Counter)
+    by_kind: Counter = dataclasses.field(default_factory=Counter)
+    per_kind: dict = dataclasses.field(default_factory=dict)
+    leaks: list = dataclasses.field(default_factory=list)
+    times: list = dataclasses.field(default_factory=list)
+    lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)
+
+    def add(self, kind: str, got: dict, leaked: bool, data: bytes) -> None:
+        with self.lock:
+            self.by_kind[kind] += 1
+            self.outcomes[got["outcome"]] += 1
+            self.per_kind[kind][got["outcome"]] += 1
+            if got["status"] is not None:
+                self.statuses[str(got["status"])] += 1
+            self.times.append(got["seconds"])
+            if leaked and len(self.leaks) < 5:
+                self.leaks.append({"kind": kind, "request": data[:120].decode("latin-1")})
+            elif leaked:
+                self.leaks.append(None)
+
+
+def _fuzz(target: Target, args) -> _Tally:
+    """``args.requests`` generated requests, each drawn from its own seed (so the set sent
+    does not depend on which worker takes it), over ``args.workers`` clients at once."""
+    tally = _Tally()
+    counter = iter(range(args.requests))
+
+    def worker():
+        while True:
+            with tally.lock:
+                i = next(counter, None)
+            if i is None:
+                return
+            rng = random.Random(args.seed * 1_000_003 + i)
+            kind, data = generate(rng, target)
+            with tally.lock:
+                tally.per_kind.setdefault(kind, Counter())
+            try:
+                got = exchange(target.port, data, args.timeout)
+            except OSError as exc:                       # counted, never lost
+                got = {"outcome": "client_error", "status": None, "seconds": 0.0, "error": str(exc)}
+            leaked = any(s in got.get("raw", b"") for s in target.secrets)
+            tally.add(kind, got, leaked, data)
+
+    workers = [threading.Thread(target=worker) for _ in range(args.workers)]
+    for t in workers:
+        t.start()
+    for t in workers:
+        t.join()
+    return tally
+
+
+def _result(target: Target, args, tally: _Tally, fuzz_seconds: float, err: dict, before: dict,
+            after: dict, limits: dict, slow_results: list[dict], alive: bool) -> dict:
+    """The report, and whether the targets were met."""
+    outcomes, statuses, by_kind, per_kind = tally.outcomes, tally.statuses, tally.by_kind, tally.per_kind
+    leaks, times = tally.leaks, tally.times
     times.sort()
     slow_ok = all(r["seconds"] is not None and r["seconds"] <= (
         limits["deadline"] if r["kind"] == "trickle" else limits["per_read"]) + 3 for r in slow_results)
@@ -599,14 +705,7 @@ def run(target: Target, args) -> int:
                                 and not leaks and alive
                                 and slow_ok and len(slow_results) == args.slow
                                 and sum(outcomes.values()) == args.requests)
-    text = json.dumps(result)
-    print(text)
-    try:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / f"http-fuzz-{target.name}.json").write_text(text + "\n")
-    except OSError:
-        pass
-    return 0 if result["target_met"] else 1
+    return result
 
 
 if __name__ == "__main__":
