@@ -1,4 +1,5 @@
-"""An HTTP server for loopback that serves a bounded number of connections at once.
+"""An HTTP server for loopback that serves a bounded number of connections at once,
+and a request reader that cannot be held open by a client trickling bytes.
 
 Both of facecast's web servers (the player's live view, the perceptual test) use it:
 beyond ``max_connections`` a connection is answered ``busy_reply`` (a whole 503
@@ -8,8 +9,11 @@ an error in a connection is one line (``log``), never a traceback.
 
 from __future__ import annotations
 
+import io
+import socket
 import sys
 import threading
+import time
 from http.server import ThreadingHTTPServer
 
 
@@ -61,3 +65,23 @@ class BoundedServer(ThreadingHTTPServer):
         if self._log is not None:
             self._log(f"connection from {client_address[0] if client_address else '-'}: "
                       f"{type(exc).__name__}: {exc}")
+
+
+class DeadlineReader(io.RawIOBase):
+    """The socket's reading side: each read waits at most ``per_read`` seconds, and none
+    starts after ``deadline`` (time.monotonic()): a client trickling a byte at a time is
+    cut off at the deadline."""
+
+    def __init__(self, sock: socket.socket, deadline: float, per_read: float):
+        super().__init__()
+        self._sock, self._deadline, self._per_read = sock, deadline, per_read
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, buffer) -> int:
+        left = self._deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError("the request did not arrive in time")
+        self._sock.settimeout(min(self._per_read, left))
+        return self._sock.recv_into(buffer)

@@ -51,7 +51,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 from pathlib import Path
 
-from facecast.http import BoundedServer
+from facecast.http import BoundedServer, DeadlineReader
 from facecast.perceptual import store
 from facecast.perceptual.movies import PerceptualError
 
@@ -86,26 +86,6 @@ class _Refused(Exception):
     def __init__(self, status: int, message: str, field: str | None = None):
         super().__init__(message)
         self.status, self.message, self.field = status, message, field
-
-
-class _DeadlineReader(io.RawIOBase):
-    """The socket's reading side: each read waits at most ``per_read`` seconds and none
-    starts after ``deadline`` (time.monotonic()), so a client trickling a byte at a time
-    cannot hold a thread longer than the deadline."""
-
-    def __init__(self, sock: socket.socket, deadline: float, per_read: float):
-        super().__init__()
-        self._sock, self._deadline, self._per_read = sock, deadline, per_read
-
-    def readable(self) -> bool:
-        return True
-
-    def readinto(self, buffer) -> int:
-        left = self._deadline - time.monotonic()
-        if left <= 0:
-            raise TimeoutError("the request did not arrive in time")
-        self._sock.settimeout(min(self._per_read, left))
-        return self._sock.recv_into(buffer)
 
 
 def _json_depth(raw: bytes) -> int:
@@ -197,7 +177,7 @@ class Handler(BaseHTTPRequestHandler):
         self.timeout = REQUEST_TIMEOUT
         super().setup()
         self.rfile.close()
-        self.rfile = io.BufferedReader(_DeadlineReader(
+        self.rfile = io.BufferedReader(DeadlineReader(
             self.connection, time.monotonic() + REQUEST_DEADLINE, REQUEST_TIMEOUT))
 
     def handle(self) -> None:

@@ -30,7 +30,7 @@ from http.server import BaseHTTPRequestHandler
 import cv2
 import numpy as np
 
-from facecast.http import BoundedServer
+from facecast.http import BoundedServer, DeadlineReader
 from facecast.errors import FacecastError
 
 __all__ = ["LiveView", "LiveViewError", "REQUEST_TIMEOUT", "REQUEST_DEADLINE", "MAX_CONNECTIONS",
@@ -93,26 +93,6 @@ def _log(text: str) -> None:
         pass
 
 
-class _DeadlineReader(io.RawIOBase):
-    """The socket's reading side: each read waits at most ``per_read`` seconds, and none
-    starts after ``deadline`` (time.monotonic()): a client trickling a byte at a time is
-    cut off at the deadline."""
-
-    def __init__(self, sock: socket.socket, deadline: float, per_read: float):
-        super().__init__()
-        self._sock, self._deadline, self._per_read = sock, deadline, per_read
-
-    def readable(self) -> bool:
-        return True
-
-    def readinto(self, buffer) -> int:
-        left = self._deadline - time.monotonic()
-        if left <= 0:
-            raise TimeoutError("the request did not arrive in time")
-        self._sock.settimeout(min(self._per_read, left))
-        return self._sock.recv_into(buffer)
-
-
 class _Handler(BaseHTTPRequestHandler):
     """One request to the live view (``self.server.view`` is the LiveView)."""
 
@@ -127,7 +107,7 @@ class _Handler(BaseHTTPRequestHandler):
     def setup(self):
         super().setup()
         self.rfile.close()
-        self.rfile = io.BufferedReader(_DeadlineReader(
+        self.rfile = io.BufferedReader(DeadlineReader(
             self.connection, time.monotonic() + REQUEST_DEADLINE, REQUEST_TIMEOUT))
         self._head = False
 

@@ -99,3 +99,19 @@ def perceptual_study(tmp_path_factory, full_model, synthetic_root):
     yield study, server.server_port
     server.shutdown()
     server.server_close()
+
+
+@pytest.fixture(scope="module")
+def model_file(model, tmp_path_factory):
+    """The default model saved to a file, one per test module."""
+    from facecast.model.modelio import save_model
+    path = tmp_path_factory.mktemp("model") / "talker.fcm"
+    save_model(model, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def loaded(model_file):
+    """The default model as read back from its file (with its model id)."""
+    from facecast.model.modelio import load_model
+    return load_model(model_file)

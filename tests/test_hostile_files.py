@@ -521,14 +521,6 @@ def _encode(args, capsys):
     return run_cli(["encode", *args], capsys)
 
 
-@pytest.fixture()
-def model_file(model, tmp_path):
-    from facecast.model.modelio import save_model
-    path = tmp_path / "talker.fcm"
-    save_model(model, path)
-    return path
-
-
 def test_a_parameter_file_records_its_model_and_another_model_refuses_it(model_file, tmp_path, capsys):
     """Before: a file of 22 components with a 49-component model ended in an IndexError
     traceback, and one of the right size for another model was encoded as garbage."""

@@ -41,7 +41,6 @@ import zmq
 
 from cli_helpers import time_limit
 
-from facecast.model.modelio import save_model
 from facecast.net import wire
 from facecast.net.loopback import encode, moving_params, reference_decode, running
 from facecast.net.models import answer_request
@@ -65,19 +64,6 @@ PEAK_RSS = 1 << 30               # what a hostile case may cost a subprocess at 
 def deadline():
     with time_limit(40):
         yield
-
-
-@pytest.fixture(scope="module")
-def model_file(model, tmp_path_factory):
-    path = tmp_path_factory.mktemp("hostile-model") / "talker.fcm"
-    save_model(model, path)
-    return path
-
-
-@pytest.fixture(scope="module")
-def loaded(model_file):
-    from facecast.model.modelio import load_model
-    return load_model(model_file)
 
 
 @pytest.fixture(scope="module")

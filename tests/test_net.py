@@ -37,19 +37,6 @@ def deadline():
 
 
 @pytest.fixture(scope="module")
-def model_file(model, tmp_path_factory):
-    path = tmp_path_factory.mktemp("net-model") / "talker.fcm"
-    save_model(model, path)
-    return path
-
-
-@pytest.fixture(scope="module")
-def loaded(model_file):
-    from facecast.model.modelio import load_model
-    return load_model(model_file)
-
-
-@pytest.fixture(scope="module")
 def stream(loaded):
     """A 50-frame stream, every packet one frame, an intra packet every 5 frames (0.2 s)."""
     pose, c = moving_params(loaded, N_FRAMES, seed=1)
