@@ -22,7 +22,7 @@ from facecast.plugins.reference import (
     check_params,
     reference_shapes,
 )
-from facecast.plugins.registry import Registry
+from facecast.plugins.registry import PluginWarning, Registry
 from facecast.corpus.synthetic import talker_shape
 
 
@@ -148,7 +148,7 @@ def test_entry_point_duplicate_of_a_built_in_names_both(monkeypatch, fresh_regis
     plugin_module.mean_clone = Widen(name="mean")
     fake_entry_points(monkeypatch, fresh_registry.group, [("mean", "facecast_test_plugin:mean_clone")])
     fresh_registry.register(MeanReference())
-    with pytest.raises(PluginError) as info:
+    with pytest.warns(PluginWarning, match="'mean'"), pytest.raises(PluginError) as info:
         fresh_registry.get("mean")
     message = str(info.value)
     assert "'mean'" in message and "built-in" in message
@@ -157,14 +157,16 @@ def test_entry_point_duplicate_of_a_built_in_names_both(monkeypatch, fresh_regis
 
 def test_entry_point_missing_a_member_is_named(monkeypatch, fresh_registry, plugin_module):
     fake_entry_points(monkeypatch, fresh_registry.group, [("no-make", "facecast_test_plugin:NoMake")])
-    with pytest.raises(PluginError, match="'no-make'.*facecast_test_plugin:NoMake.*make"):
+    with pytest.warns(PluginWarning, match="no-make"), \
+            pytest.raises(PluginError, match="'no-make'.*facecast_test_plugin:NoMake.*make"):
         fresh_registry.get("no-make")
 
 
 def test_entry_point_that_fails_to_import_is_named(monkeypatch, fresh_registry, plugin_module):
     fake_entry_points(monkeypatch, fresh_registry.group,
                       [("ghost", "facecast_no_such_module_anywhere:Plugin")])
-    with pytest.raises(PluginError, match="ghost = facecast_no_such_module_anywhere:Plugin.*failed"):
+    with pytest.warns(PluginWarning, match="ghost"), \
+            pytest.raises(PluginError, match="ghost = facecast_no_such_module_anywhere:Plugin.*failed"):
         fresh_registry.get("ghost")
 
 
