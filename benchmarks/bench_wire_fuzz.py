@@ -69,8 +69,8 @@ from _common import OUT
 
 from facecast.codec.bitstream import SegmentCoding, StreamHeader
 from facecast.net import wire
-from facecast.net.loopback import encode, moving_params
-from facecast.net.models import ModelCache, answer_request
+from facecast.net.loopback import ModelService, encode, moving_params
+from facecast.net.models import ModelCache
 from facecast.net.relay import Relay
 from facecast.player.playback import Player
 
@@ -468,34 +468,6 @@ class Runner:
         self.stop.set()
         self.thread.join(10)
         return not self.thread.is_alive()
-
-
-class ModelService:
-    def __init__(self, files):
-        self.files = files
-        self.sock = zmq.Context.instance().socket(zmq.ROUTER)
-        self.sock.setsockopt(zmq.LINGER, 0)
-        self.sock.bind(f"tcp://{HOST}:*")
-        self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
-        self.port = int(self.endpoint.rsplit(":", 1)[1])
-        self.requests = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self):
-        while not self._stop.is_set():
-            if not self.sock.poll(50):
-                continue
-            frames = self.sock.recv_multipart()
-            self.requests += 1
-            if len(frames) >= 3 and frames[1] == b"":
-                self.sock.send_multipart(frames[:2] + answer_request(frames[2:], self.files.get))
-
-    def close(self):
-        self._stop.set()
-        self._thread.join(5)
-        self.sock.close(0)
 
 
 def main() -> int:

@@ -15,7 +15,7 @@ import numpy as np
 
 from facecast.net.publisher import Publisher, Source
 
-__all__ = ["moving_params", "encode", "source_of", "running", "reference_decode"]
+__all__ = ["moving_params", "encode", "source_of", "running", "reference_decode", "ModelService"]
 
 
 def moving_params(model, n_frames: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -87,3 +87,37 @@ def running(target, *args, **kwargs):
 
 def publisher(model_path, bind: str = "tcp://127.0.0.1:*", **kwargs) -> Publisher:
     return Publisher(model_path, bind, **kwargs)
+
+
+class ModelService:
+    """A model service on 127.0.0.1 for tests and benchmarks: a ROUTER answering model
+    requests from a dict id -> file bytes, in a thread (or never answering: ``silent``)."""
+
+    def __init__(self, files: dict[str, bytes], silent: bool = False):
+        import zmq
+
+        self.files, self.silent, self.requests = files, silent, 0
+        self.sock = zmq.Context.instance().socket(zmq.ROUTER)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.bind("tcp://127.0.0.1:*")
+        self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.port = int(self.endpoint.rsplit(":", 1)[1])
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        from facecast.net.models import answer_request
+
+        while not self._stop.is_set():
+            if not self.sock.poll(50):
+                continue
+            frames = self.sock.recv_multipart()
+            self.requests += 1
+            if not self.silent and len(frames) >= 3 and frames[1] == b"":       # REQ: id, "", body
+                self.sock.send_multipart(frames[:2] + answer_request(frames[2:], self.files.get))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.sock.close(0)

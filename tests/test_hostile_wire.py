@@ -42,8 +42,7 @@ import zmq
 from cli_helpers import time_limit
 
 from facecast.net import wire
-from facecast.net.loopback import encode, moving_params, reference_decode, running
-from facecast.net.models import answer_request
+from facecast.net.loopback import ModelService, encode, moving_params, reference_decode, running
 from facecast.net.publisher import Publisher
 from facecast.net.receiver import Receiver
 from facecast.net.relay import Relay
@@ -134,34 +133,6 @@ class Broadcast:
         self._stop.set()
         self._thread.join(5)
         self.pub.close(0)
-
-
-class ModelService:
-    """A ROUTER answering model requests from a dict id -> bytes (or not at all: ``silent``)."""
-
-    def __init__(self, files: dict[str, bytes], silent: bool = False):
-        self.files, self.silent, self.requests = files, silent, 0
-        self.sock = zmq.Context.instance().socket(zmq.ROUTER)
-        self.sock.setsockopt(zmq.LINGER, 0)
-        self.sock.bind("tcp://127.0.0.1:*")
-        self.port = int(self.sock.getsockopt_string(zmq.LAST_ENDPOINT).rsplit(":", 1)[1])
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self):
-        while not self._stop.is_set():
-            if not self.sock.poll(50):
-                continue
-            frames = self.sock.recv_multipart()
-            self.requests += 1
-            if not self.silent and len(frames) >= 3 and frames[1] == b"":
-                self.sock.send_multipart(frames[:2] + answer_request(frames[2:], self.files.get))
-
-    def close(self):
-        self._stop.set()
-        self._thread.join(5)
-        self.sock.close(0)
 
 
 # ---------------------------------------------------------------- subprocesses
