@@ -6,7 +6,7 @@ import argparse
 import os
 import sys
 
-from facecast.cli import net, perceptual, speech, track
+from facecast.cli import enrol, label, landmarks, net, perceptual, speech, track
 from facecast.cli.args import emit, fraction, key_value, number_in, positive_int
 from facecast.cli.codec import add_commands, add_eval_codec
 from facecast.cli.segments import add_eval as add_eval_segments
@@ -14,7 +14,7 @@ from facecast.errors import FacecastError
 
 # Each area adds its own commands from its own module (tracking, network, speech,
 # perceptual test), so that the CLI is not one long file.
-AREAS = (track, net, speech, perceptual)
+AREAS = (landmarks, label, enrol, track, net, speech, perceptual)
 
 
 def cmd_build(args) -> int:
