@@ -52,7 +52,7 @@ def main() -> int:
     results = []
     for path in paths:
         model = load_model(path)
-        appearance, source = fitting_appearance(model, path, None)
+        appearance, source = fitting_appearance(model, path, corpus)   # checked by clip hashes
         fitting = FittingModel(model, appearance=appearance)
         result = evaluate_tracking(model, fitting, held_out_clips(model, corpus, clips=args.clips),
                                    progress=False)

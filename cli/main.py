@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from dataclasses import replace
 
 from facecast.cli import enrol, label, landmarks, net, perceptual, speech, track
 from facecast.cli.args import emit, fraction, key_value, number_in, positive_int
@@ -37,12 +38,24 @@ def cmd_build(args) -> int:
                                 segments=args.segments, segment_params=dict(args.segment_param or []),
                                 points=points, centre=args.centre_clips)
     model_id = save_model(model, args.output)
+    _store_fitting_appearance(replace(model, model_id=model_id), args.output, corpus, args.quiet)
     segments = "".join(f", {s.name} {s.n_modes} modes ({s.n_open} open frames)"
                        for s in model.segments)
     print(f"{args.output}: model {model_id}, {report.summary()}, t_shape {model.t_shape}, "
           f"t_appearance {model.t_appearance}, t_combined {model.t_combined}, "
           f"{model.reference.n_pixels} pixels{segments}", file=sys.stderr)
     return 0
+
+
+def _store_fitting_appearance(model, model_path, corpus, quiet: bool) -> None:
+    """Keep the tracker's fitting appearance beside a model just built (``MODEL.aam.npz``):
+    the model file names its training clips by content, not by path, so this is the one
+    moment the training frames are surely at hand."""
+    from facecast.track.appearance import store_fitting_appearance
+
+    path = store_fitting_appearance(model, model_path, corpus, progress=not quiet)
+    if path is not None and not quiet:
+        print(f"{path}: the tracker's fitting appearance", file=sys.stderr)
 
 
 def cmd_info(args) -> int:

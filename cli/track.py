@@ -86,7 +86,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("-o", "--output", required=True, help="parameter file to write (.npz)")
     p.add_argument("--corpus", default=None,
                    help="the model's training corpus, for its fitting appearance "
-                        "(default: the corpus the model names, or MODEL.aam.npz beside it)")
+                        "(checked against its clip hashes; default: MODEL.aam.npz, which build writes)")
     p.add_argument("--start", default=None,
                    help="landmarks for the first frame instead of the detector: a .npy (corpus "
                         "format), .pts or OpenFace .csv; its first frame with a face is used")

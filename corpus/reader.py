@@ -8,6 +8,7 @@ input is reported as :class:`~facecast.errors.CorpusError` naming the file.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import numbers
 import re
@@ -26,7 +27,7 @@ from facecast.progress import track
 __all__ = [
     "Clip", "Word", "Corpus", "FrameReport",
     "open_corpus", "read_landmarks", "read_alignment", "count_frames",
-    "iter_video", "iter_labelled_frames", "read_labelled_list",
+    "iter_video", "iter_labelled_frames", "read_labelled_list", "clip_hash",
 ]
 
 # GRID .align times count 1/1000 of a frame at 25 fps.
@@ -191,6 +192,33 @@ def read_landmarks(clip: Clip | str | Path) -> np.ndarray:
     else:
         arr = _read_npy(path)
     return arr
+
+
+CLIP_HASH_VERSION = b"facecast-clip-hash-1\0"
+
+
+def clip_hash(clip: Clip) -> str:
+    """SHA-256 (hex) of what a clip is: its video file's bytes and its landmarks' values.
+
+    A model records this for every training clip instead of the corpus's path, so
+    its id depends on the data alone (the same corpus in another folder builds the
+    same model) and a published model does not say where it was made. The
+    landmarks are hashed as float32 little-endian values with their shape, so a
+    ``.npy`` file and a folder of ``.pts`` files holding the same points agree.
+    """
+    h = hashlib.sha256(CLIP_HASH_VERSION)
+    try:
+        with open(clip.video, "rb") as f:
+            h.update(b"video %d\0" % clip.video.stat().st_size)
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    except OSError as e:
+        raise CorpusError(f"{clip.video}: cannot read video: {e}") from e
+    marks = np.array(read_landmarks(clip), dtype="<f4")
+    marks[np.isnan(marks)] = np.nan       # one NaN bit pattern, whatever wrote the file
+    h.update(b"landmarks %d %d\0" % marks.shape[:2])
+    h.update(marks.tobytes())
+    return h.hexdigest()
 
 
 def _read_npy(path: Path) -> np.ndarray:

@@ -23,7 +23,8 @@ from facecast.model.procrustes import (align_similarity_batch, generalised_procr
 from facecast.model.segments import (finish_segments, owned_pixel_weights, plan_segments,
                                      release_owned_pixels, resolve_specs, sample_segments)
 from facecast.model.warp import ReferenceFrame, make_reference_frame, sample_frame, triangulate
-from facecast.corpus.reader import Corpus, FrameReport, select_frames, iter_labelled_frames, read_landmarks
+from facecast.corpus.reader import (Corpus, FrameReport, clip_hash, iter_labelled_frames,
+                                     read_landmarks, select_frames)
 from facecast.errors import ModelError
 from facecast.plugins.reference import check_params, reference_shapes
 from facecast.progress import track
@@ -282,7 +283,8 @@ def _model_meta(corpus: Corpus, training: TrainingShapes, used, options: _BuildO
         "frames_skipped": training.report.frames_skipped,
         "clips": [c.name for c in used],
         "labelled_frames": None if options.frames is None else len(training.frames),
-        "corpus": str(corpus.root),
+        # What the data was, never where it was: see corpus.reader.clip_hash.
+        "clip_hashes": [clip_hash(c) for c in used],
         "variance": float(options.variance),
         "count": options.count,
         "sub_variance": float(options.sub_variance),

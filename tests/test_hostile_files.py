@@ -554,3 +554,71 @@ def test_a_malformed_model_id_in_a_parameter_file_is_refused(tmp_path):
              model_id=np.array("not an id"))
     with pytest.raises(ParamFileError, match="model_id"):
         load_params(path)
+
+
+# --------------------------------------------------------------------------- (e) what a model records
+
+def _copy_corpus(src: Path, dst: Path, clips) -> Path:
+    import shutil
+    for kind, suffix in (("video", ".mkv"), ("landmarks", ".npy")):
+        (dst / kind).mkdir(parents=True)
+        for c in clips:
+            shutil.copy(src / kind / f"{c.name}{suffix}", dst / kind / f"{c.name}{suffix}")
+    return dst
+
+
+def test_a_model_names_its_data_by_content_never_by_path(train_corpus, tmp_path):
+    """The same corpus in two folders builds one model id, and no folder path is in the file
+    (before: meta "corpus" held the path as given to build, so the ids differed)."""
+    from facecast.corpus.reader import clip_hash, open_corpus
+    from facecast.model.build import build_model
+    from facecast.model.modelio import save_model
+
+    ids, files = [], []
+    for where in ("a-builder's-folder", "elsewhere/deeper"):
+        root = _copy_corpus(train_corpus.root, tmp_path / where, train_corpus.clips)
+        model, _ = build_model(open_corpus(root), variance=0.9, progress=False)
+        path = tmp_path / f"{len(ids)}.fcm"
+        ids.append(save_model(model, path))
+        files.append(path.read_bytes())
+        assert model.meta["clip_hashes"] == [clip_hash(c) for c in open_corpus(root).clips]
+    assert ids[0] == ids[1]
+    for data in files:
+        assert str(tmp_path).encode() not in data and b"builder" not in data
+
+
+def test_a_corpus_with_the_same_clip_names_but_other_data_is_not_used_for_fitting(
+        model, train_corpus, tmp_path):
+    """The tracker's fitting appearance is built only from the model's own training clips,
+    checked by their hashes; a corpus whose landmarks differ is refused, by clip name."""
+    from facecast.corpus.reader import open_corpus
+    from facecast.model.modelio import load_model, save_model
+    from facecast.track.appearance import appearance_path, fitting_appearance
+
+    root = _copy_corpus(train_corpus.root, tmp_path / "other", train_corpus.clips)
+    victim = train_corpus.clips[0].name
+    marks = np.load(root / "landmarks" / f"{victim}.npy")
+    np.save(root / "landmarks" / f"{victim}.npy", marks + 0.5)
+    path = tmp_path / "m.fcm"
+    save_model(model, path)
+    loaded = load_model(path)
+    _, source = fitting_appearance(loaded, path, open_corpus(root))
+    assert "own appearance" in source and victim in source
+    assert not appearance_path(path).exists()
+    _, source = fitting_appearance(loaded, path, train_corpus)
+    assert "training frames" in source
+
+
+def test_build_keeps_the_fitting_appearance_beside_the_model(train_corpus, tmp_path):
+    """``facecast build`` writes MODEL.aam.npz, so ``facecast track MODEL VIDEO`` needs no corpus."""
+    from facecast.model.modelio import load_model
+    from facecast.track.appearance import appearance_path, fitting_appearance
+
+    out = tmp_path / "m.fcm"
+    root = _copy_corpus(train_corpus.root, tmp_path / "c", train_corpus.clips)
+    run = subprocess.run([sys.executable, "-m", "facecast", "build", str(root), "-o", str(out),
+                          "--variance", "0.9", "--quiet"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert appearance_path(out).is_file()
+    _, source = fitting_appearance(load_model(out), out, None)
+    assert source == str(appearance_path(out))

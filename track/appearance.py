@@ -20,8 +20,9 @@ import numpy as np
 
 from facecast.model.combined import Model
 from facecast.model.warp import make_reference_frame, sample_frame, triangulate
-from facecast.corpus.reader import Corpus, iter_labelled_frames, open_corpus
+from facecast.corpus.reader import Corpus, clip_hash, iter_labelled_frames
 from facecast.errors import CorpusError, ModelError
+from facecast.files import atomic_write
 from facecast.track.aam import GrayAppearance, fill_outside, model_appearance, to_gray
 
 OUTLINE = list(range(0, 27))        # iBUG jaw 0-16 and brows 17-26
@@ -109,10 +110,8 @@ def save_appearance(app: GrayAppearance, path, model_id: str, grow: float) -> No
                   points=ref.points, triangles=ref.triangles, pixels=ref.pixels,
                   tri_index=ref.tri_index, extension=app.extension, mean=app.mean,
                   modes=app.modes, variances=app.variances, residual=np.array(app.residual))
-    tmp = Path(str(path) + ".tmp")
-    with open(tmp, "wb") as f:
+    with atomic_write(path) as f:      # exclusive temporary file, then renamed
         np.savez(f, **arrays)
-    tmp.replace(path)
 
 
 def load_appearance(path, model_id: str, grow: float) -> GrayAppearance | None:
@@ -128,13 +127,47 @@ def load_appearance(path, model_id: str, grow: float) -> GrayAppearance | None:
         return None
 
 
+def check_training_corpus(model: Model, corpus: Corpus) -> None:
+    """CorpusError unless ``corpus`` holds ``model``'s training clips with the same content.
+
+    The model's ``clip_hashes`` say what each training clip was; a corpus with the
+    same clip names may hold other data (the bootstrap's tracked landmarks and the
+    original ones, or another talker's clips of the same names).
+    """
+    clips = model.meta.get("clips") or []
+    hashes = model.meta.get("clip_hashes")
+    if hashes is None:
+        return                      # a model older than clip hashes: nothing to check against
+    if len(hashes) != len(clips):
+        raise ModelError(f"the model lists {len(clips)} clips but {len(hashes)} clip hashes")
+    wanted = sorted({int(c) for c, _ in model.training_frames}) if model.training_frames is not None \
+        else range(len(clips))
+    for i in wanted:
+        if clip_hash(corpus.clip(clips[i])) != hashes[i]:
+            raise CorpusError(f"{corpus.root}: clip {clips[i]!r} is not the one the model was "
+                              f"built from (its video or landmarks differ)")
+
+
+def store_fitting_appearance(model: Model, model_path, corpus: Corpus, grow: float = GROW,
+                             progress: bool = False) -> Path | None:
+    """Build the fitting appearance of a model just written to ``model_path`` from its training
+    corpus and keep it beside it; None where it does not apply (not 68 iBUG points)."""
+    if model.n_landmarks != 68 or model.training_frames is None or not model.model_id:
+        return None
+    app = corpus_appearance(model, corpus, grow, progress=progress)
+    path = appearance_path(model_path)
+    save_appearance(app, path, model.model_id, grow)
+    return path
+
+
 def fitting_appearance(model: Model, model_path=None, corpus: Corpus | None = None,
                        grow: float = GROW, progress: bool = False) -> tuple[GrayAppearance, str]:
     """The best fitting appearance to be had, and where it came from.
 
-    In order: the file beside the model; built from the model's training frames in
-    the corpus the model names (if it is still there), or else in ``corpus``, then
-    stored beside the model; else the facecast model's own appearance (no outline ring).
+    In order: the file beside the model (``facecast build`` writes it); built from the
+    model's training frames in ``corpus``, if that corpus holds them (checked against the
+    model's clip hashes), then stored beside the model; else the facecast model's own
+    appearance (no outline ring).
     """
     # Only a model read from a file has an id to tie the stored appearance to.
     path = appearance_path(model_path) if model_path is not None and model.model_id else None
@@ -142,25 +175,16 @@ def fitting_appearance(model: Model, model_path=None, corpus: Corpus | None = No
         app = load_appearance(path, model.model_id, grow)
         if app is not None:
             return app, f"{path}"
-    # The corpus the model was built from first: a corpus with the same clip names
-    # may hold other landmarks (the bootstrap's tracked corpus and the original).
-    candidates = []
-    if model.meta.get("corpus"):
-        try:
-            candidates.append(open_corpus(model.meta["corpus"]))
-        except CorpusError:
-            pass                    # moved or gone: try the one given
     if corpus is not None:
-        candidates.append(corpus)
-    for candidate in candidates:
         try:
-            app = corpus_appearance(model, candidate, grow, progress=progress)
-        except (CorpusError, ModelError):
-            continue                # not the model's training corpus
+            check_training_corpus(model, corpus)
+            app = corpus_appearance(model, corpus, grow, progress=progress)
+        except (CorpusError, ModelError) as e:
+            return model_appearance(model), f"the model's own appearance (no outline ring: {e})"
         if path is not None:
             try:
                 save_appearance(app, path, model.model_id, grow)
             except OSError:
                 pass                # a read-only folder: rebuild next time
-        return app, f"training frames in {candidate.root}"
+        return app, f"training frames in {corpus.root}"
     return model_appearance(model), "the model's own appearance (no outline ring)"

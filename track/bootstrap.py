@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +25,8 @@ from facecast.corpus.reader import iter_video, open_corpus, read_labelled_list
 from facecast.errors import CorpusError
 from facecast.progress import Progress
 from facecast.track.aam import FittingModel
-from facecast.track.appearance import GROW, corpus_appearance, save_appearance, appearance_path
+from facecast.track.appearance import (GROW, appearance_path, corpus_appearance, save_appearance,
+                                       store_fitting_appearance)
 from facecast.track.tracker import DEFAULT_THRESHOLD, Tracker
 
 
@@ -77,6 +79,7 @@ def bootstrap(corpus_root, labels, output, work=None, variance: float = 0.95,
     full_corpus = open_corpus(work, clips=build_clips)
     full, report = build_model(full_corpus, variance=variance, progress=progress)
     full_id = save_model(full, output)
+    store_fitting_appearance(replace(full, model_id=full_id), output, full_corpus, progress=progress)
     summary = {
         "labelled_model": str(small_path), "labelled_model_id": small_id,
         "labelled_frames": small.meta["n_train"], "labelled_t_combined": small.t_combined,
