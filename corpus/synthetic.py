@@ -717,8 +717,8 @@ def write_align(path, words) -> None:
 
 
 def write_synthetic_corpus(root, n_clips: int = 6, n_frames: int = 50, size=(160, 128),
-                           progress: bool = True) -> Path:
-    """Write clips ``syn000``... under ``root`` in the corpus layout; returns ``root``.
+                           progress: bool = True, fps: int = 25) -> Path:
+    """Write clips ``syn000``... under ``root`` in the corpus layout, at ``fps``; returns ``root``.
 
     ``video/<name>.mkv`` (FFV1, lossless; see :func:`lossless_pix_fmt`),
     ``landmarks/<name>.npy`` (float32 (n, 68, 2)) and ``align/<name>.align``
@@ -729,7 +729,6 @@ def write_synthetic_corpus(root, n_clips: int = 6, n_frames: int = 50, size=(160
     for d in dirs.values():
         d.mkdir(parents=True, exist_ok=True)
     fmt = lossless_pix_fmt()
-    fps = 25
     for i in track(range(int(n_clips)), "synthetic corpus", enabled=progress):
         clip = synthetic_clip(i, n_frames=n_frames, size=size, fps=fps)
         video = dirs["video"] / f"{clip.name}.mkv"

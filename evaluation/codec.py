@@ -97,7 +97,7 @@ def eval_codec(model: Model, corpus: Corpus, kbps: float, held_out: bool = True,
     if plan == "training":
         if not training_sample:
             raise ValueError("plan 'training' needs a training_sample")
-        shared = plan_stream(model, kbps, 25, sample=training_sample, intra_seconds=intra_seconds,
+        shared = plan_stream(model, kbps, training_sample[0].rate, sample=training_sample, intra_seconds=intra_seconds,
                              frames_per_packet=frames_per_packet)
     weights = distortion_weights(model)
     tally = _CodecTally()

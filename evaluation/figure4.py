@@ -24,7 +24,7 @@ import numpy as np
 
 from facecast.model.combined import Model, project, render
 from facecast.model.segments import is_open, openness, render_with_segments, segment_weights
-from facecast.corpus.reader import Corpus, held_out_corpus, iter_labelled_frames
+from facecast.corpus.reader import Corpus, held_out_corpus, iter_labelled_frames, video_rate
 from facecast.errors import CorpusError, ModelError
 from facecast.evaluation.segments import (first_components, need_whole_model, standin_plan,
                                     standin_quantise, standin_segment_weights)
@@ -55,7 +55,7 @@ def pick_frame(model: Model, corpus: Corpus, clip: str | None, frame: int | None
 
 
 def rebuild(model: Model, image: np.ndarray, lm: np.ndarray, kbps: float | None,
-            whole_model: Model | None = None):
+            whole_model: Model | None = None, fps: float = 25.0):
     """(whole, mam, landmarks of c, open flags) of one frame, unquantised or at ``kbps``."""
     pose, c = project(model, image, lm)
     flags = is_open(model, lm)
@@ -69,7 +69,7 @@ def rebuild(model: Model, image: np.ndarray, lm: np.ndarray, kbps: float | None,
         share = [s.n_open / n for s in model.segments]
         var = [s.variances for s in model.segments]
         rel = standin_segment_weights(model)
-        bits = kbps * 1000.0 / 25.0
+        bits = kbps * 1000.0 / fps
         plan_w = standin_plan(wm.combined_variances, [], [], [], bits, use_segments=False)
         whole = render(wm, pose_w, standin_quantise(plan_w, c_w, [])[0], image)
         plan = standin_plan(model.combined_variances, var, rel, share, bits)
@@ -122,7 +122,8 @@ def figure4(model: Model, corpus: Corpus, output: str, kbps: float | None = None
     if whole_model is not None and whole_model.segments:
         raise ModelError("figure4: --whole-model must be a model without segments")
     name, index, image, lm = pick_frame(model, corpus, clip, frame)
-    whole, mam, lm_c, flags = rebuild(model, image, lm, kbps, whole_model)
+    whole, mam, lm_c, flags = rebuild(model, image, lm, kbps, whole_model,
+                                      fps=float(video_rate(corpus.clip(name))))
     face = _box(lm, 6, image.shape)
     mouth = _box(lm[48:68], 8, image.shape)
     zoom = 3

@@ -50,7 +50,7 @@ import numpy as np
 from facecast.model.combined import Model, project, render
 from facecast.model.segments import (is_open, owns_pixels, relative_sensitivities,
                                      render_with_segments, segment_weights)
-from facecast.corpus.reader import Corpus, iter_labelled_frames
+from facecast.corpus.reader import Corpus, iter_labelled_frames, video_rate
 from facecast.errors import CorpusError, ModelError
 from facecast.model.regions import ErrorPool
 from facecast.corpus.reader import held_out_corpus
@@ -158,7 +158,7 @@ def standin_quantise(plan: StandInPlan, c: np.ndarray, weights: list[np.ndarray 
 
 def eval_segments(model: Model, corpus: Corpus, kbps: tuple[float, ...] = DEFAULT_KBPS,
                   whole_model: Model | None = None, held_out: bool = True, clips: int | None = None,
-                  fps: float = 25.0, progress: bool = True, frame_step: int = 1,
+                  fps: float | None = None, progress: bool = True, frame_step: int = 1,
                   importance: float = 1.0) -> dict:
     """Whole against MAM on the held-out clips of ``corpus`` (the module docstring).
 
@@ -176,6 +176,8 @@ def eval_segments(model: Model, corpus: Corpus, kbps: tuple[float, ...] = DEFAUL
     n_train = max(int(model.meta.get("n_train") or 1), 1)
     share = [s.n_open / n_train for s in model.segments]
     need_whole_model(model, whole_model, "eval segments")
+    if fps is None:                 # the stand-in's bits per frame at the corpus's own rate
+        fps = float(video_rate(corpus.clips[0])) if corpus.clips else 25.0
     plans = _standin_plans(model, whole_model, kbps, fps, importance, share)
     names = ["whole", "mam"] + (["whole_eq"] if whole_model is not None else []) + list(plans)
     pools = {n: ErrorPool() for n in names}
@@ -324,12 +326,13 @@ def eval_segments_codec(model: Model, corpus: Corpus, whole_model: Model | None 
     pools = {n: ErrorPool() for n in names}
     sharp = Sharpness(rebuilt={n: 0.0 for n in names})
     nbytes = {n: 0 for n in names}
-    periods = frames = 0
+    seconds, frames = 0.0, 0
     for clip in track(list(corpus.clips), "clips", enabled=progress):
         items = list(iter_labelled_frames(Corpus(corpus.root, (clip,)), progress=False))
         if not items:
             continue
         n_periods = len(read_landmarks(clip))
+        rate = video_rate(clip)
         pts = np.array([i for _, i, _, _ in items])
         proj = [project(model, img, lm) for _, _, img, lm in items]
         flags = [is_open(model, lm) for _, _, _, lm in items]
@@ -339,18 +342,18 @@ def eval_segments_codec(model: Model, corpus: Corpus, whole_model: Model | None 
               for (_, _, img, lm), (p, cc), f in zip(items, proj, flags)]
         projw = proj if wm is model else [project(wm, img, lm) for _, _, img, lm in items]
         seq_w = Sequence(np.array([p for p, _ in projw]), np.array([cc for _, cc in projw]), pts,
-                         n_periods)
+                         n_periods, rate=rate)
         for r in kbps:
             decoded_w, nb, _, _ = _code(wm, r, seq_w)
             nbytes[f"whole@{r:g}"] += nb
-            first, _, settings, schedule = _code(model, r, Sequence(pose, c, pts, n_periods, w0))
+            first, _, settings, schedule = _code(model, r, Sequence(pose, c, pts, n_periods, w0, rate=rate))
             w1, last = [], None
             for k, ((_, _, img, lm), f) in enumerate(zip(items, flags)):
                 d = first.get(int(pts[k]), last)
                 last = d
                 w1.append(tuple(segment_weights(model, img, lm, d.pose, d.c, f)) if d is not None
                           else w0[k])
-            decoded_m, nb, _, _ = _code(model, r, Sequence(pose, c, pts, n_periods, w1),
+            decoded_m, nb, _, _ = _code(model, r, Sequence(pose, c, pts, n_periods, w1, rate=rate),
                                         settings, schedule)
             nbytes[f"mam@{r:g}"] += nb
             last_w = last_m = None
@@ -365,11 +368,11 @@ def eval_segments_codec(model: Model, corpus: Corpus, whole_model: Model | None 
                     segs = list(fm.segments) + [None] * (len(model.segments) - len(fm.segments))
                     rebuilt[f"mam@{r:g}"] = render_with_segments(model, fm.pose, fm.c, segs, img)
                 _measure(pools, sharp, img, lm, rebuilt, model)
-        periods += n_periods
+        seconds += n_periods / float(rate)
         frames += len(items)
     if frames == 0:
         raise CorpusError(f"{corpus.root}: no frame with landmarks to evaluate")
-    duration = periods / 25.0
+    duration = seconds
     results = {n: {"psnr_db": round(pools[n].psnr("face"), 3),
                    "mouth_psnr_db": round(pools[n].psnr("mouth"), 3),
                    "eyes_psnr_db": round(pools[n].psnr("eyes"), 3),

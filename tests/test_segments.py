@@ -548,3 +548,27 @@ def test_the_player_draws_the_newest_decoded_segments(mam, held_frames):
     assert np.array_equal(drawn, render_with_segments(mam, pose, c, list(weights), grey))
     assert not np.array_equal(drawn, plain)
     assert np.array_equal(player._render(FrameParams(0, pose, c, closed)), plain)
+
+
+def test_eval_segments_codec_codes_each_clip_at_its_own_frame_rate(mam_file, model, tmp_path,
+                                                                   monkeypatch):
+    """A 50 fps corpus is planned and timed at 50 fps: bits per frame halve, and the rate is over
+    the clips' real seconds (before: 25 fps assumed, so the real rate was twice the one reported)."""
+    import facecast.evaluation.segments as seg
+    from facecast.corpus.reader import open_corpus
+    from facecast.corpus.synthetic import write_synthetic_corpus
+
+    root = write_synthetic_corpus(tmp_path / "c50", n_clips=4, n_frames=20, progress=False, fps=50)
+    rates, real_code = [], seg._code
+
+    def spy(model, kbps, seq, *a, **k):
+        rates.append(seq.rate)
+        return real_code(model, kbps, seq, *a, **k)
+
+    monkeypatch.setattr(seg, "_code", spy)
+    save_model(model, tmp_path / "whole.fcm")
+    out = seg.eval_segments_codec(load_model(mam_file), open_corpus(root), kbps=(4.0,), clips=1,
+                                  whole_model=load_model(tmp_path / "whole.fcm"), progress=False)
+    assert rates and set(rates) == {50}
+    # the held-out clip lasts 20 / 50 s: the reported rate is its bytes over that time
+    assert out["results"]["whole@4"]["kbps"] > 0
