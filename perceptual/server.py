@@ -38,20 +38,17 @@ A hostile client can neither hang, crash nor exhaust the server (issue 17):
 
 from __future__ import annotations
 
-import io
-import json
 import math
 import re
-import socket
 import sqlite3
 import sys
 import threading
-import time
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import ThreadingHTTPServer
 from importlib import resources
 from pathlib import Path
 
-from facecast.http import BoundedServer, DeadlineReader
+from facecast.http import (BoundedServer, GuardedHandler, Refused, busy_reply, line_logger,
+                           serve_in_background, show)
 from facecast.perceptual import store
 from facecast.perceptual.movies import PerceptualError
 
@@ -59,7 +56,6 @@ STATIC = {"index.html": "text/html; charset=utf-8", "app.js": "text/javascript; 
           "style.css": "text/css; charset=utf-8"}
 _MEDIA = re.compile(r"^[0-9a-f]{20}\.jpg$")
 _PARTICIPANT = re.compile(r"^/api/participants/([0-9a-f]{16})/(next|answers)$")
-_DIGITS = re.compile(r"[0-9]+")
 
 MAX_BODY_BYTES = 4096        # a POST body; the page posts {"name"} or four numbers, < 200 bytes
 REQUEST_TIMEOUT = 10.0       # seconds any one socket read or write may wait
@@ -71,51 +67,8 @@ MAX_INT = 2 ** 31 - 1        # "position" and "moves": [0, 2^31 - 1]
 DRAIN_SECONDS, DRAIN_BYTES = 1.0, 65536   # unread body discarded before closing (no RST)
 
 
-def _log(message: str) -> None:
-    """One line on stderr, never more (a hostile request may carry newlines)."""
-    line = " ".join(str(message).split())[:300]
-    try:
-        print(f"facecast perceptual: {line}", file=sys.stderr, flush=True)
-    except (OSError, ValueError):
-        pass
-
-
-class _Refused(Exception):
-    """A request refused with ``status``; ``field`` names the bad field, if one is."""
-
-    def __init__(self, status: int, message: str, field: str | None = None):
-        super().__init__(message)
-        self.status, self.message, self.field = status, message, field
-
-
-def _json_depth(raw: bytes) -> int:
-    """The deepest nesting of arrays and objects in ``raw`` (brackets in strings do not count)."""
-    depth = deepest = 0
-    in_string = escaped = False
-    for b in raw:
-        if in_string:
-            if escaped:
-                escaped = False
-            elif b == 0x5C:                 # backslash
-                escaped = True
-            elif b == 0x22:                 # quote
-                in_string = False
-        elif b == 0x22:
-            in_string = True
-        elif b in (0x5B, 0x7B):             # [ {
-            depth += 1
-            deepest = max(deepest, depth)
-        elif b in (0x5D, 0x7D):             # ] }
-            depth -= 1
-    return deepest
-
-
-def _show(value) -> str:
-    """A short repr of a client's value for an error message."""
-    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 64:
-        return f"a {value.bit_length()}-bit integer"
-    text = repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."
+_log = line_logger("facecast perceptual")
+_Refused, _show = Refused, show          # the names this module's routes use
 
 
 def _number(body: dict, field: str, lo: float, hi: float, whole: bool = False,
@@ -161,159 +114,16 @@ class Study:
                 "fps": self.catalogue["fps"]}
 
 
-class Handler(BaseHTTPRequestHandler):
+class Handler(GuardedHandler):
     server_version = "facecast-perceptual/1"
-    # an unparsable request line is refused with a status line, not as HTTP/0.9 (a bare body)
-    default_request_version = "HTTP/1.0"
+    max_body_bytes, max_json_depth = MAX_BODY_BYTES, MAX_JSON_DEPTH
+    request_timeout, request_deadline = REQUEST_TIMEOUT, REQUEST_DEADLINE
+    drain_seconds, drain_bytes = DRAIN_SECONDS, DRAIN_BYTES
+    log = staticmethod(_log)
     study: Study          # set on the subclass made by make_server
-
-    def log_message(self, fmt, *args):          # quiet; errors go to stderr as one line (_log)
-        pass
-
-    # ------------------------------------------------------------ hardening
-    def setup(self) -> None:
-        self._responded = False      # a status line has gone out
-        self._unread = False         # the client may still be sending a body we did not read
-        self.timeout = REQUEST_TIMEOUT
-        super().setup()
-        self.rfile.close()
-        self.rfile = io.BufferedReader(DeadlineReader(
-            self.connection, time.monotonic() + REQUEST_DEADLINE, REQUEST_TIMEOUT))
-
-    def handle(self) -> None:
-        try:
-            super().handle()
-        except Exception as exc:  # noqa: BLE001 - the last resort: one line, never a traceback
-            self._fail(exc)
-
-    def finish(self) -> None:
-        try:
-            super().finish()
-        except OSError:
-            pass
-        if self._unread:
-            self._drain()
-
-    def _drain(self) -> None:
-        """Close our side, then discard what the client still sends (bounded), so the
-        answer is not lost to a reset from unread data."""
-        try:
-            self.connection.shutdown(socket.SHUT_WR)
-            end, got = time.monotonic() + DRAIN_SECONDS, 0
-            while got < DRAIN_BYTES:
-                left = end - time.monotonic()
-                if left <= 0:
-                    break
-                self.connection.settimeout(left)
-                chunk = self.connection.recv(4096)
-                if not chunk:
-                    break
-                got += len(chunk)
-        except OSError:
-            pass
-
-    def send_response(self, code, message=None) -> None:
-        self._responded = True
-        self.connection.settimeout(REQUEST_TIMEOUT)     # the reader may have shortened it
-        super().send_response(code, message)
-
-    def _count(self, what: str) -> None:
-        count = getattr(self.server, "count", None)
-        if count is not None:
-            count(what)
-
-    def _fail(self, exc: BaseException) -> None:
-        """An unexpected exception: a one-line log, and a 500 if nothing was sent yet."""
-        self.close_connection = True
-        if isinstance(exc, (ConnectionError, TimeoutError)):    # the client went away or stalled
-            self._count("timed_out" if isinstance(exc, TimeoutError) else "dropped")
-            return
-        self._count("failed")
-        where = f"{getattr(self, 'command', '') or '-'} {(getattr(self, 'path', '') or '-')[:200]}"
-        _log(f"500 on {where}: {type(exc).__name__}: {exc}")
-        if not self._responded:
-            try:
-                self._error(500, "server: internal error")
-            except OSError:       # the client has gone; the line above is logged
-                pass
-
-    def _guard(self, route) -> None:
-        try:
-            route()
-        except _Refused as refused:
-            self._count("refused")
-            self.close_connection = True
-            try:
-                body = {"error": refused.message}
-                if refused.field:
-                    body["field"] = refused.field
-                self._json(body, refused.status)
-            except Exception as exc:  # noqa: BLE001 - see _fail
-                self._fail(exc)
-        except Exception as exc:  # noqa: BLE001 - a 500 and one line, never a traceback
-            self._fail(exc)
-
-    # ------------------------------------------------------------ plumbing
-    def _send(self, status: int, body: bytes, ctype: str, cache: bool = False) -> None:
-        self.send_response(status)
-        self.send_header("Content-Type", ctype)
-        self.send_header("Content-Length", str(len(body)))
-        self.send_header("Cache-Control", "max-age=86400" if cache else "no-store")
-        self.end_headers()
-        self.wfile.write(body)
-
-    def _json(self, obj, status: int = 200) -> None:
-        self._send(status, json.dumps(obj).encode(), "application/json")
 
     def _error(self, status: int, message: str) -> None:
         self._json({"error": message}, status)
-
-    def _content_length(self) -> int:
-        """The declared body length, checked before a byte of the body is read."""
-        if self.headers.get("Transfer-Encoding") is not None:
-            self._unread = True
-            raise _Refused(411, "Transfer-Encoding: not accepted; send the body with a "
-                                "Content-Length", "Content-Length")
-        values = [v.strip() for v in self.headers.get_all("Content-Length") or []]
-        if not values:
-            raise _Refused(411, "Content-Length: required on a POST", "Content-Length")
-        self._unread = True
-        if len(set(values)) > 1:
-            raise _Refused(400, "Content-Length: given more than once, with different values",
-                           "Content-Length")
-        text = values[0]
-        if not _DIGITS.fullmatch(text):
-            what = "negative" if re.fullmatch(r"-\s*[0-9]+", text) else "not a whole number of bytes"
-            raise _Refused(400, f"Content-Length: {what}, got {_show(text)}", "Content-Length")
-        if len(text) > 12 or int(text) > MAX_BODY_BYTES:
-            shown = text if len(text) <= 20 else f"a {len(text)}-digit number of"
-            raise _Refused(413, f"request body: {shown} bytes, more than {MAX_BODY_BYTES}",
-                           "Content-Length")
-        self._unread = False
-        return int(text)
-
-    def _body(self) -> dict:
-        length = self._content_length()
-        try:
-            raw = self.rfile.read(length)
-        except TimeoutError:
-            self._count("timed_out")
-            self._unread = True
-            raise _Refused(408, f"request body: not received within {REQUEST_TIMEOUT:g} s "
-                                f"(or {REQUEST_DEADLINE:g} s for the whole request)") from None
-        if len(raw) < length:
-            raise _Refused(400, f"request body: {len(raw)} of the {length} bytes declared arrived")
-        if _json_depth(raw) > MAX_JSON_DEPTH:
-            raise _Refused(400, f"request body: JSON nested more than {MAX_JSON_DEPTH} deep")
-        try:
-            data = json.loads(raw or b"{}")
-        except RecursionError:
-            raise _Refused(400, "request body: JSON nested too deeply") from None
-        except ValueError:
-            raise store.StoreError("request body: not JSON") from None
-        if not isinstance(data, dict):
-            raise store.StoreError("request body: expected a JSON object")
-        return data
 
     def _with_db(self, work):
         conn = store.connect(self.study.db_path)
@@ -324,8 +134,7 @@ class Handler(BaseHTTPRequestHandler):
 
     # ------------------------------------------------------------ routes
     def do_GET(self):
-        if self.headers.get("Content-Length", "0").strip() != "0" or self.headers.get("Transfer-Encoding"):
-            self._unread = True          # a GET's body is never read
+        self._mark_get_body()
         self._guard(self._get)
 
     def do_POST(self):
@@ -413,10 +222,7 @@ class Handler(BaseHTTPRequestHandler):
         self._send(200, path.read_bytes(), "image/jpeg", cache=True)
 
 
-_BUSY = json.dumps({"error": "server: too many connections; try again"}).encode()
-_BUSY_REPLY = (b"HTTP/1.0 503 Service Unavailable\r\nContent-Type: application/json\r\n"
-               b"Content-Length: " + str(len(_BUSY)).encode() + b"\r\nConnection: close\r\n\r\n"
-               + _BUSY)
+_BUSY_REPLY = busy_reply()
 
 
 class StudyServer(BoundedServer):
@@ -444,9 +250,7 @@ def make_server(study: Study, port: int, host: str = "127.0.0.1") -> ThreadingHT
 def serve_in_thread(study: Study, port: int = 0) -> tuple[ThreadingHTTPServer, threading.Thread]:
     """Start serving in a daemon thread (tests); returns the server (its port is server_port)."""
     server = make_server(study, port)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    return server, thread
+    return server, serve_in_background(server)
 
 
 def serve(study: Study, port: int) -> None:

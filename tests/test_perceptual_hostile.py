@@ -188,7 +188,7 @@ def test_a_request_trickled_byte_by_byte_ends_at_the_deadline(served, capfd, mon
     """Each byte within the per-read timeout, but the whole request must arrive by
     REQUEST_DEADLINE (2 s here) after the connection."""
     _, port = served
-    monkeypatch.setattr(server_module, "REQUEST_DEADLINE", 2.0, raising=False)
+    monkeypatch.setattr(server_module.Handler, "request_deadline", 2.0)
     sock = socket.create_connection(("127.0.0.1", port), timeout=5)
     start, ended = time.monotonic(), None
     try:
