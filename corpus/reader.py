@@ -28,7 +28,13 @@ __all__ = [
     "Clip", "Word", "Corpus", "FrameReport",
     "open_corpus", "read_landmarks", "read_alignment", "count_frames",
     "iter_video", "iter_labelled_frames", "read_labelled_list", "clip_hash",
+    "VIDEO_SUFFIXES", "list_videos",
 ]
+
+# The file name endings taken for videos where a folder is given for its videos
+# (``facecast landmarks``, ``label``, ``enrol``); a corpus's video/ takes any name.
+VIDEO_SUFFIXES = frozenset({".mpg", ".mpeg", ".mp4", ".m4v", ".mkv", ".webm", ".avi", ".mov",
+                            ".ts", ".mts", ".wmv", ".flv", ".ogv", ".3gp", ".dv", ".y4m"})
 
 # GRID .align times count 1/1000 of a frame at 25 fps.
 ALIGN_UNITS_PER_SECOND = 25000.0
@@ -90,6 +96,44 @@ class FrameReport:
 
 
 # --------------------------------------------------------------------------- corpus
+
+
+def list_videos(inputs) -> list[Path]:
+    """The video files named on a command line, in the order given: a file as given, a
+    folder for its visible video files (by suffix, in name order), a corpus folder for
+    those of its ``video/``. Clip names (file names without suffix) must be unique."""
+    if isinstance(inputs, (str, Path)):
+        inputs = [inputs]
+    out: list[Path] = []
+    for item in inputs:
+        path = Path(item)
+        if path.is_dir():
+            folder = path / "video" if (path / "video").is_dir() else path
+            try:
+                found = sorted(p for p in folder.iterdir() if not p.name.startswith(".")
+                               and p.suffix.lower() in VIDEO_SUFFIXES and p.is_file())
+            except OSError as exc:
+                raise CorpusError(f"{folder}: cannot list folder: {exc}") from None
+            if not found:
+                raise CorpusError(f"{folder}: no videos in this folder (looked for "
+                                  f"{', '.join(sorted(VIDEO_SUFFIXES))})")
+            out.extend(found)
+        elif path.is_file():
+            if path.name.startswith("."):
+                raise CorpusError(f"{path}: a hidden file cannot be a corpus clip (open_corpus "
+                                  f"skips hidden names); rename it")
+            out.append(path)
+        else:
+            raise CorpusError(f"{path}: no such video or folder")
+    if not out:
+        raise CorpusError("no videos given")
+    names: dict[str, Path] = {}
+    for path in out:
+        if path.stem in names and names[path.stem].resolve() != path.resolve():
+            raise CorpusError(f"{path}: clip name {path.stem!r} is taken twice "
+                              f"(also {names[path.stem]}); clips are named by file name")
+        names[path.stem] = path
+    return list(dict.fromkeys(out))
 
 
 def _check_clips_arg(clips: object) -> int | None:

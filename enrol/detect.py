@@ -63,7 +63,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from facecast.corpus.reader import count_frames, iter_video
+from facecast.corpus.reader import VIDEO_SUFFIXES, count_frames, iter_video, list_videos
 
 from facecast.errors import CorpusError, FacecastError
 from facecast.files import atomic_write, temp_name, write_text
@@ -92,9 +92,6 @@ PREDICTOR_FILE = ("models", "shape_predictor_68_face_landmarks.dat")
 RECORD_FORMAT = "facecast-detect-1"
 
 # Accepted inside a folder given as input; a file named on its own is taken whatever its name.
-VIDEO_SUFFIXES = frozenset({".mpg", ".mpeg", ".mp4", ".m4v", ".mkv", ".webm", ".avi", ".mov",
-                            ".ts", ".mts", ".wmv", ".flv", ".ogv", ".3gp", ".dv", ".y4m"})
-
 _HOW_TO = ('pip install "facecast[landmarks]" (dlib-bin and face-recognition-models), '
            "or place the landmarks by hand with 'facecast label'")
 
@@ -303,41 +300,6 @@ def detect_clip(video, frames: Iterable[int] | None = None, face: int | None = N
 # --------------------------------------------------------------------------- a corpus
 
 
-def _list_videos(videos) -> list[Path]:
-    """The video files named, a folder standing for its visible video files (by suffix)."""
-    if isinstance(videos, (str, os.PathLike)):
-        videos = [videos]
-    out: list[Path] = []
-    for item in videos:
-        path = Path(item)
-        if path.is_dir():
-            try:
-                found = sorted(p for p in path.iterdir() if not p.name.startswith(".")
-                               and p.suffix.lower() in VIDEO_SUFFIXES and p.is_file())
-            except OSError as exc:
-                raise CorpusError(f"{path}: cannot list folder: {exc}") from None
-            if not found:
-                raise CorpusError(f"{path}: no videos in this folder (looked for "
-                                  f"{', '.join(sorted(VIDEO_SUFFIXES))})")
-            out.extend(found)
-        elif path.is_file():
-            if path.name.startswith("."):
-                raise CorpusError(f"{path}: a hidden file cannot be a corpus clip (open_corpus "
-                                  f"skips hidden names); rename it")
-            out.append(path)
-        else:
-            raise CorpusError(f"{path}: no such video or folder")
-    if not out:
-        raise CorpusError("no videos given")
-    names: dict[str, Path] = {}
-    for path in out:
-        if path.stem in names:
-            raise CorpusError(f"{path}: clip name {path.stem!r} is taken twice "
-                              f"(also {names[path.stem]})")
-        names[path.stem] = path
-    return out
-
-
 def _source_stamp(path: Path) -> dict:
     st = path.stat()
     return {"source": str(path.resolve()), "bytes": st.st_size, "mtime_ns": st.st_mtime_ns}
@@ -468,7 +430,7 @@ def write_landmarks_corpus(videos, output, copy: bool = False, face: int | None 
     Clips already done from the same source are skipped, so an interrupted run resumes.
     Returns a summary: output, clips, written, skipped, frames, detected, detection_rate
     and ``per_clip`` (clip, frames, detected, median_confidence, skipped)."""
-    sources = _list_videos(videos)
+    sources = list_videos(videos)
     face = _check_face(face)
     root = Path(output)
     if root.exists() and not root.is_dir():

@@ -37,7 +37,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from facecast.corpus.reader import count_frames, iter_video
+from facecast.corpus.reader import count_frames, iter_video, list_videos
 from facecast.errors import CorpusError
 from facecast.files import write_bytes
 from facecast.progress import Progress, track
@@ -47,7 +47,6 @@ from facecast.track.detect import detect_faces
 __all__ = [
     "MAX_FRAMES",
     "MIN_STEP",
-    "VIDEO_EXTENSIONS",
     "Candidate",
     "Video",
     "choose_candidates",
@@ -58,8 +57,6 @@ __all__ = [
     "frame_jpeg_path",
 ]
 
-VIDEO_EXTENSIONS = (".mpg", ".mpeg", ".mp4", ".m4v", ".mkv", ".webm", ".avi", ".mov", ".ts",
-                    ".flv", ".wmv", ".ogv")
 MAX_FRAMES = 400          # candidates at most (default of --frames); the paper labelled 50
 MAX_FRAMES_LIMIT = 5000   # what --frames may ask for: the page's state and FPS stay small
 MIN_STEP = 3              # frames between candidates at least: neighbours are near copies
@@ -113,34 +110,10 @@ def _check_clip_name(name: str, path: Path) -> str:
 
 
 def find_videos(paths) -> list[Video]:
-    """The videos named on the command line: files as given, and in each folder the video
-    files (by extension), or those in its ``video/`` if it is a corpus folder."""
-    found: dict[str, Path] = {}
+    """The videos named on the command line (corpus.reader.list_videos), by clip name."""
     if not paths:
         raise CorpusError("no videos given: name video files or folders of them")
-    for given in paths:
-        path = Path(given)
-        if path.is_dir():
-            folder = path / "video" if (path / "video").is_dir() else path
-            try:
-                files = sorted(p for p in folder.iterdir() if p.is_file()
-                               and not p.name.startswith(".")
-                               and p.suffix.lower() in VIDEO_EXTENSIONS)
-            except OSError as exc:
-                raise CorpusError(f"{folder}: cannot list folder: {exc.strerror}") from None
-            if not files:
-                raise CorpusError(f"{folder}: no videos (looked for "
-                                  f"{', '.join(VIDEO_EXTENSIONS)})")
-        elif path.is_file():
-            files = [path]
-        else:
-            raise CorpusError(f"{path}: no such video file or folder")
-        for f in files:
-            name = _check_clip_name(f.stem, f)
-            if name in found and found[name].resolve() != f.resolve():
-                raise CorpusError(f"{f}: two videos for clip {name!r} (also {found[name]}); "
-                                  "clips are named by file name, so rename one")
-            found[name] = f
+    found = {_check_clip_name(f.stem, f): f for f in list_videos(paths)}
     return [Video(name, p.resolve()) for name, p in sorted(found.items())]
 
 

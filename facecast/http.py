@@ -27,6 +27,8 @@ import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
+from facecast.errors import FacecastError
+
 
 class BoundedServer(ThreadingHTTPServer):
     daemon_threads = True
@@ -110,8 +112,9 @@ class DeadlineReader(io.RawIOBase):
 _DIGITS = re.compile(r"[0-9]+")
 
 
-class Refused(Exception):
-    """A request refused with ``status``; ``field`` names the bad field, if one is."""
+class Refused(FacecastError, ValueError):
+    """A request refused with ``status`` (a 4xx); ``field`` names the bad field, if one is.
+    Raised by a route, answered by ``GuardedHandler._guard``; it never leaves a server."""
 
     def __init__(self, status: int, message: str, field: str | None = None):
         super().__init__(message)

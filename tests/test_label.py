@@ -138,7 +138,7 @@ def test_find_videos(tmp_path, synthetic_root):
     other = tmp_path / "other"
     other.mkdir()
     (other / "a.mkv").symlink_to(synthetic_root / "video" / "syn001.mkv")
-    with pytest.raises(CorpusError, match="two videos for clip 'a'"):
+    with pytest.raises(CorpusError, match="clip name 'a' is taken twice"):
         find_videos([folder, other])
     spaced = tmp_path / "my video.mkv"
     spaced.symlink_to(src)

@@ -1,0 +1,99 @@
+"""Bootstrap tracking of every frame of the recordings, resumable clip by clip.
+
+The model of the labelled frames tracks each recording from its first frame (the
+face detector's start, or the frame's label if it has one), as ``facecast
+bootstrap`` does. Each finished recording's tracked landmarks (NaN where the fit was
+lost) are kept in ``WORK/tracked/<clip>.npy`` and listed in ``WORK/tracked/state.json``
+with the labelled model's id and the video's size and time, so a run that stops is
+resumed without tracking a finished recording again; a new labelled model or a
+changed video is tracked afresh.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+from facecast.corpus.reader import iter_video
+from facecast.enrol.enrol_inputs import Recording, save_npy, video_signature
+from facecast.model.combined import Model
+from facecast.track.aam import FittingModel
+from facecast.track.tracker import Tracker
+
+from facecast.files import write_text
+from facecast.progress import Progress
+
+STATE_FILE = "state.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackedRecording:
+    """A recording (its frame count the frames decoded) and its tracked landmarks."""
+
+    recording: Recording
+    landmarks: np.ndarray      # (frames, 68, 2) float32, NaN rows where lost
+    resumed: bool              # read back from an earlier run, not tracked now
+
+    @property
+    def lost(self) -> np.ndarray:
+        return ~np.isfinite(self.landmarks).all(axis=(1, 2))
+
+
+def _read_state(path: Path, key: dict) -> dict:
+    """The finished recordings of an earlier run with the same model and threshold."""
+    try:
+        state = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(state, dict) or state.get("key") != key or not isinstance(state.get("clips"), dict):
+        return {}
+    return state["clips"]
+
+
+def _resumed(folder: Path, rec: Recording, entry) -> np.ndarray | None:
+    """The tracked landmarks an earlier run left for ``rec``, if they are still its own."""
+    if not isinstance(entry, dict) or {k: entry.get(k) for k in ("video", "size", "mtime_ns")} != \
+            video_signature(rec.video):
+        return None
+    try:
+        rows = np.load(folder / f"{rec.name}.npy", allow_pickle=False)
+    except (OSError, ValueError):
+        return None
+    if rows.ndim != 3 or rows.shape[1:] != (68, 2) or len(rows) != entry.get("frames"):
+        return None
+    return rows.astype(np.float32)
+
+
+def track_recordings(model: Model, fitting: FittingModel, recordings: list[Recording],
+                     folder: Path, starts: dict[str, np.ndarray], threshold: float,
+                     progress: bool = True):
+    """Yield a TrackedRecording per recording, in order; each finished one is kept in ``folder``.
+
+    ``starts`` maps a clip to the landmarks of its first frame, where they are known."""
+    folder.mkdir(parents=True, exist_ok=True)
+    key = {"labelled_model_id": model.model_id, "threshold": threshold}
+    done = _read_state(folder / STATE_FILE, key)
+    bar = Progress("tracking every frame", total=sum(r.frames for r in recordings), enabled=progress)
+    for rec in recordings:
+        rows = _resumed(folder, rec, done.get(rec.name))
+        resumed = rows is not None
+        if rows is None:
+            tracker = Tracker(model, fitting, threshold=threshold, start=starts.get(rec.name))
+            lost = np.full((model.n_landmarks, 2), np.nan, np.float32)
+            out = []
+            for image in iter_video(rec.video):
+                result = tracker.track(image)
+                out.append(lost if result.lost else result.landmarks.astype(np.float32))
+                bar.update()
+            rows = np.stack(out)
+            save_npy(folder / f"{rec.name}.npy", rows)
+            done[rec.name] = dict(video_signature(rec.video), frames=len(rows))
+            write_text(folder / STATE_FILE, json.dumps({"key": key, "clips": done}, indent=1) + "\n")
+        else:
+            bar.update(len(rows))
+        # The frames decoded are the recording's frames, whatever its container declared.
+        actual = dataclasses.replace(rec, frames=len(rows), train=min(rec.train, len(rows)))
+        yield TrackedRecording(actual, rows, resumed)
+    bar.close()
