@@ -33,6 +33,9 @@ SUBSYSTEM_ERRORS = {
     "facecast.params": {"ParamFileError": ("errors.FacecastError", "ValueError")},
     "facecast.corpus.landmark_import": {"LandmarkImportError": ("errors.FacecastError", "ValueError")},
     "facecast.track.detect": {"DetectorError": ("errors.FacecastError", "RuntimeError")},
+    "facecast.http": {"Refused": ("errors.FacecastError", "ValueError")},
+    "facecast.enrol.detect": {"LandmarksExtraMissing": ("errors.FacecastError", "ImportError")},
+    "facecast.enrol.label": {"LabelError": ("errors.FacecastError", "ValueError")},
     "facecast.net.sockets": {"NetError": ("errors.FacecastError", "OSError")},
     "facecast.net.models": {"ModelFetchError": ("facecast.net.sockets:NetError",)},
     "facecast.net.receiver": {"ForeignModelError": ("errors.FacecastError", "LookupError"),
@@ -54,7 +57,7 @@ SUBSYSTEM_ERRORS = {
 }
 
 # The subsystems: each top-level folder, installed as facecast.<folder>; facecast/ itself too.
-SUBSYSTEMS = ("model", "codec", "corpus", "track", "net", "player", "speech", "perceptual",
+SUBSYSTEMS = ("model", "codec", "corpus", "track", "enrol", "net", "player", "speech", "perceptual",
               "evaluation", "cli", "plugins")
 
 BUILTIN_EXCEPTIONS = {name for name, value in vars(builtins).items()

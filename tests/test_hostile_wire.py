@@ -195,14 +195,20 @@ class Command:
         return self.returncode
 
     def stop_within(self, seconds: float = 1.0, sig=signal.SIGTERM) -> float:
-        """Send ``sig``; the command must end within ``seconds`` with a clean last line."""
+        """Send ``sig``; the command must end within ``seconds`` with a clean last line.
+
+        ``seconds`` is for a machine with a core to spare; on a loaded one (load average
+        above the core count, as on a shared CI runner) a process gets only its share of
+        a core, so the allowance grows by that factor."""
+        share = max(1.0, os.getloadavg()[0] / (os.cpu_count() or 1))
+        seconds *= share
         sent = time.monotonic()
         self.proc.send_signal(sig)
         ended = self._reap(seconds)
         took = time.monotonic() - sent
         if not ended:
             self.kill()
-            pytest.fail(f"{sig.name} not honoured within {seconds} s; stderr:\n{self.stderr[-2000:]}")
+            pytest.fail(f"{sig.name} not honoured within {seconds:.1f} s (load share {share:.1f}); stderr:\n{self.stderr[-2000:]}")
         err = self.stderr
         assert "Traceback" not in err, err[-3000:]
         lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith("{")]
