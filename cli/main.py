@@ -54,8 +54,13 @@ def _store_fitting_appearance(model, model_path, corpus, quiet: bool) -> None:
     from facecast.track.appearance import store_fitting_appearance
 
     path = store_fitting_appearance(model, model_path, corpus, progress=not quiet)
-    if path is not None and not quiet:
-        print(f"{path}: the tracker's fitting appearance", file=sys.stderr)
+    if path is not None:
+        # and the tracker's per-model matrices (MODEL.fit.npz), so the first serve starts warm
+        from facecast.track.appearance import load_appearance, GROW
+        from facecast.track.precompute import fitting_model_for
+        fitting_model_for(model, model_path, load_appearance(path, model.model_id, GROW))
+        if not quiet:
+            print(f"{path}: the tracker's fitting appearance", file=sys.stderr)
 
 
 def cmd_info(args) -> int:

@@ -103,44 +103,76 @@ def _curve_options(p, server: bool, client: bool) -> None:
 # ---------------------------------------------------------------- serve
 
 
-def cmd_serve(args) -> int:
-    from facecast.model.modelio import load_model
-    from facecast.net.publisher import (VIDEO_SUFFIXES, Publisher, encoded_source, stream_source,
-                                        tracked_video_source)
-    from facecast.net.sockets import load_curve
+def _serve_source(args, model, stop):
+    """The source SOURCE names: a stream file, a parameter file or corpus clip (encoded
+    here), or video tracked live (a video file, a capture device, a URL)."""
+    from facecast.net.publisher import VIDEO_SUFFIXES, encoded_source, stream_source, tracked_video_source
+    from facecast.net.sources import source_kind
     from facecast.params import ParamFileError
 
-    model = load_model(args.model)
     path = Path(args.input)
+    tracked = source_kind(args.input) is not None or (path.suffix.lower() in VIDEO_SUFFIXES
+                                                      and path.is_file())
+    if tracked:
+        import cv2
+
+        cv2.setNumThreads(1)        # the live path on one thread, OpenCV's workers included
+        return tracked_video_source(model, args.model, args.input, args.kbps or 2.0, args.intra,
+                                    args.frames_per_packet, loop=args.loop, speed=args.speed,
+                                    max_delay_s=args.max_delay, stop=stop)
     if not path.exists():
         raise ParamFileError(f"{path}: no such file or folder")
     if path.is_file() and path.read_bytes()[:4] == b"FCST":
-        source = stream_source(path, model)
         if args.kbps is not None:
             print(f"facecast: warning: {path} is a stream file, sent as encoded; --kbps ignored",
                   file=sys.stderr)
-    elif path.suffix.lower() in VIDEO_SUFFIXES:
-        source = tracked_video_source(model, args.model, path, args.kbps or 2.0, args.intra,
-                                      args.frames_per_packet)
-    else:
-        if args.kbps is None:
-            raise ParamFileError(f"{path}: a parameter file or corpus clip is encoded here: give --kbps")
-        source = encoded_source(model, path, args.kbps, args.intra, args.frames_per_packet, args.clip,
-                                args.two_pass)
+        return stream_source(path, model)
+    if args.kbps is None:
+        raise ParamFileError(f"{path}: a parameter file or corpus clip is encoded here: give --kbps")
+    return encoded_source(model, path, args.kbps, args.intra, args.frames_per_packet, args.clip,
+                          args.two_pass)
+
+
+def _tracking_summary(report: dict) -> str:
+    return (f"facecast: serve: {report['frames']} frames tracked live, {report['fits_cut_short']} "
+            f"fits cut short, {report['fits_skipped']} skipped, {report['frames_dropped']} dropped, "
+            f"{report['frames_lost']} lost; capture to send p50 {report['lag_ms_p50']} ms, "
+            f"p99 {report['lag_ms_p99']} ms, max {report['lag_ms_max']} ms")
+
+
+def cmd_serve(args) -> int:
+    from facecast.model.modelio import load_model
+    from facecast.net.publisher import Publisher
+    from facecast.net.sockets import load_curve
+    from facecast.track.precompute import blas_threads
+
+    model = load_model(args.model)
     curve = load_curve(args.curve_secret, None, args.curve_clients)
     signals = _StopOnSignals("serve")
-    pub = Publisher(args.model, args.bind, curve, args.model_bind)
-    print(json.dumps({"bound": pub.endpoint, "model_service": pub.model_endpoint,
-                      "model_id": pub.model_id, "session": pub.session, "source": source.name,
-                      "kbps": source.kbps, "periods": source.periods}), file=sys.stderr, flush=True)
-    try:
-        with signals as stop:
-            pub.stop_event = stop
-            stats = pub.run(source, loop=args.loop, speed=args.speed, stop=stop,
-                            warmup_s=args.warmup or 0.0)
-    finally:
-        pub.close()
+    # One BLAS thread for the whole live process (the tracker's matrices, its fits, the
+    # encoder): on a loaded machine a second thread waits for a core (README "Broadcast").
+    with signals as stop, blas_threads(1):
+        source = _serve_source(args, model, stop)
+        try:
+            pub = Publisher(args.model, args.bind, curve, args.model_bind)
+            try:
+                start = {"bound": pub.endpoint, "model_service": pub.model_endpoint,
+                         "model_id": pub.model_id, "session": pub.session, "source": source.name,
+                         "kbps": source.kbps, "periods": source.periods}
+                if source.live is not None:
+                    start.update(live=True, rate=str(source.header.rate),
+                                 fitting=source.live.fitting, blas=source.live.blas)
+                print(json.dumps(start), file=sys.stderr, flush=True)
+                pub.stop_event = stop
+                stats = pub.run(source, loop=args.loop, speed=args.speed, stop=stop,
+                                warmup_s=args.warmup or 0.0)
+            finally:
+                pub.close()
+        finally:
+            source.close()
     signals.said()
+    if "tracking" in stats and not args.json:
+        print(_tracking_summary(stats["tracking"]), file=sys.stderr)
     if args.json:
         print(json.dumps(stats))
     return 0
@@ -287,12 +319,21 @@ def add_commands(subparsers) -> None:
     """Add ``serve``, ``relay``, ``play`` and ``keygen``."""
     p = subparsers.add_parser("serve", help="broadcast a stream in real time on a ZeroMQ PUB socket")
     p.add_argument("model", help="the model file the stream is for (served to receivers that lack it)")
-    p.add_argument("input", help="a stream file (.fcs), a parameter file (.npz) or a corpus folder "
-                                 "(encoded here at --kbps); a video once the tracker exists")
+    p.add_argument("input", metavar="SOURCE",
+                   help="a stream file (.fcs), a parameter file (.npz) or a corpus folder "
+                        "(encoded here at --kbps); or video tracked live and encoded one-pass: a "
+                        "video file (played at its own rate), a capture device /dev/videoN, or a "
+                        "URL (rtsp://, http://, udp://, rtp://, ...)")
     p.add_argument("--bind", required=True, help="endpoint to bind, e.g. tcp://127.0.0.1:5555 "
                                                  "(tcp://127.0.0.1:* picks a free port)")
-    p.add_argument("--loop", action="store_true", help="start again at the end, for ever")
-    p.add_argument("--kbps", type=kbit_rate, default=None, help="rate for a parameter file or corpus clip")
+    p.add_argument("--loop", action="store_true",
+                   help="start again at the end, for ever (pts continue); an error for a capture "
+                        "device or a live stream")
+    p.add_argument("--kbps", type=kbit_rate, default=None,
+                   help="rate for a parameter file or corpus clip (a tracked video: default 2)")
+    p.add_argument("--max-delay", type=duration_seconds, default=0.1,
+                   help="tracked video: a frame's fit ends at most this many seconds after its "
+                        "capture, cut short or skipped if need be (counted; default 0.1)")
     p.add_argument("--intra", type=interval_seconds, default=0.5,
                    help="seconds between intra packets when encoding here (default 0.5; on lossy "
                         "links 0.04, every frame intra, with about twice the --kbps: "
@@ -304,7 +345,9 @@ def add_commands(subparsers) -> None:
                    help="plan the rate from the input itself (slower to start; default one-pass, live)")
     p.add_argument("--model-bind", default=None,
                    help="endpoint of the model service (default: the same host, a free port)")
-    p.add_argument("--speed", type=_speed, default=1.0, help="send this many times faster (tests)")
+    p.add_argument("--speed", type=_speed, default=1.0,
+                   help="send this many times faster (tests; a video file plays faster, a live "
+                        "source cannot)")
     p.add_argument("--warmup", type=duration_seconds, default=None,
                    help="seconds to wait (serving models) before the first packet")
     p.add_argument("--json", action="store_true", help="print what was sent, as JSON, at the end")

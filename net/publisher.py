@@ -5,11 +5,19 @@
 
 A **source** is a stream header and an iterable of ``Packet`` (codec/bitstream.py)
 with pts, frame count and send time: a stream file (``stream_source``), a
-parameter file or corpus clip encoded here (``encoded_source``), or a live encoder
-over frames as they arrive (``live_source``: the hook for a tracked video).
-Packets leave at their send time (``Packet.send_time`` frame periods after the
-first, divided by ``speed``); a HEADER message goes out before every intra packet,
+parameter file or corpus clip encoded here (``encoded_source``), a live encoder
+over frames as they arrive (``live_source``), or video tracked live
+(``tracked_video_source``: a file at its own rate, a capture device or a URL, from
+net/sources.py). Packets leave at their send time (``Packet.send_time`` frame periods
+after the first, divided by ``speed``), a tracked source's as soon as they are encoded
+(the source keeps the time); a HEADER message goes out before every intra packet,
 so a receiver joining at any moment starts within one intra interval (spec/wire.md).
+
+A tracked source keeps up with its video or says it did not: each frame has until
+``max_delay_s`` after its capture (the frame budget, default ``MAX_DELAY_S``); its fit
+stops there (``cut_short``), and a frame whose time is already up when the tracker gets
+to it repeats the last parameters (``skipped``), so the delay from capture to send
+stays bounded however slow the machine. ``LiveTracking`` counts both and the delays.
 """
 
 from __future__ import annotations
@@ -17,23 +25,29 @@ from __future__ import annotations
 import secrets
 import threading
 import time
-from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, replace
 from fractions import Fraction
 from pathlib import Path
 
+import numpy as np
 import zmq
 
 from facecast.codec.bitstream import Decoder, Packet, StreamHeader, read_stream
 from facecast.errors import BitstreamError, ModelError
 from facecast.net import wire
+from facecast.corpus.reader import VIDEO_SUFFIXES   # re-exported: what serve takes for a video
 from facecast.net.models import MODEL_SNDHWM, answer_request
 from facecast.net.sockets import MAX_REQUEST_FRAME, Curve, NetError, bind, configure, endpoint_host
 
-__all__ = ["Publisher", "Source", "stream_source", "encoded_source", "live_source",
-           "VIDEO_SUFFIXES"]
+__all__ = ["MAX_DELAY_S", "VIDEO_SUFFIXES", "LiveTracking", "Publisher", "Source", "encoded_source",
+           "live_source", "stream_source", "tracked_video_source"]
 
-VIDEO_SUFFIXES = {".mp4", ".mkv", ".avi", ".mov", ".mpg", ".mpeg", ".webm"}
+# The frame budget: a tracked frame's fit ends at most this long after its capture.
+MAX_DELAY_S = 0.1
+# Capture-to-send delays kept for the percentiles: the last 10,000 frames (400 s at 25 fps).
+LAG_WINDOW = 10_000
 
 
 @dataclass
@@ -43,6 +57,12 @@ class Source:
     periods: int | None             # the length in frame periods (a loop's pts step); None: live
     name: str = ""
     kbps: float | None = None
+    live: LiveTracking | None = None            # a tracked source: sent as encoded, measured
+    on_close: Callable[[], None] | None = None  # releases a device, URL or file
+
+    def close(self) -> None:
+        if self.on_close is not None:
+            self.on_close()
 
 
 def stream_source(path, model) -> Source:
@@ -119,24 +139,107 @@ def live_source(model, frames: Iterable, kbps: float, rate: Fraction, intra_seco
     return Source(settings.header, packets(), None, name, kbps)
 
 
+class LiveTracking:
+    """What a tracked live source did: frames fitted, cut short at their deadline, skipped
+    (no time left: the last parameters repeated), dropped (the capture queue was full),
+    lost (poor fit), and each frame's delay from capture to the send of its packet."""
+
+    def __init__(self, fitting: str = "", blas: str = ""):
+        self.fitting, self.blas = fitting, blas     # where the tracker's matrices came from
+        self.frames = self.fitted = self.cut_short = self.skipped = self.dropped = self.lost = 0
+        self.lags: deque[float] = deque(maxlen=LAG_WINDOW)
+        self.lag_max = 0.0
+        self._captured: deque[tuple[int, float]] = deque()     # (pts, capture time), not yet sent
+
+    def captured(self, pts: int, when: float) -> None:
+        self.frames += 1
+        self._captured.append((pts, when))
+
+    def sent(self, packet: Packet, now: float) -> None:
+        last = packet.pts + packet.n_frames
+        while self._captured and self._captured[0][0] < last:
+            pts, when = self._captured.popleft()
+            if pts >= packet.pts:             # older ones were never sent (dropped by the encoder)
+                self.lags.append(now - when)
+                self.lag_max = max(self.lag_max, now - when)
+
+    def report(self) -> dict:
+        lags = np.array(self.lags) * 1000 if self.lags else np.zeros(1)
+        late = self.cut_short + self.skipped
+        return {"frames": self.frames, "fitted": self.fitted, "fits_cut_short": self.cut_short,
+                "fits_skipped": self.skipped, "frames_dropped": self.dropped,
+                "frames_lost": self.lost,
+                "late_share": round(late / self.frames, 4) if self.frames else 0.0,
+                "lag_ms_p50": round(float(np.percentile(lags, 50)), 2),
+                "lag_ms_p99": round(float(np.percentile(lags, 99)), 2),
+                "lag_ms_max": round(self.lag_max * 1000, 2),
+                "fitting": self.fitting, "blas": self.blas}
+
+
 def tracked_video_source(model, model_path, path, kbps: float, intra_seconds: float,
-                         frames_per_packet: int) -> Source:
-    """A video tracked live, encoded one-pass and sent as the tracker goes."""
-    from facecast.track.aam import FittingModel
+                         frames_per_packet: int, *, loop: bool = False, speed: float = 1.0,
+                         max_delay_s: float = MAX_DELAY_S, stop: threading.Event | None = None,
+                         threads: int | None = 1) -> Source:
+    """Video tracked live, encoded one-pass and sent as the tracker goes.
+
+    ``path``: a video file (played at its own rate, ``speed`` times faster; ``loop``:
+    again and again, pts continuing), a capture device ``/dev/videoN`` or a URL
+    (net/sources.py), or an open ``VideoSource``. ``max_delay_s`` is the frame budget
+    (module doc). ``threads`` caps the BLAS pools while the matrices are built and
+    while the source runs (``track.precompute.blas_threads``; None: as they are).
+    The tracker's matrices are read from beside the model, or computed and kept there.
+    """
+    from facecast.net.sources import Capture, VideoSource, open_source
     from facecast.track.appearance import fitting_appearance
+    from facecast.track.detect import detect_faces
+    from facecast.track.precompute import blas_state, blas_threads, fitting_model_for
     from facecast.track.tracker import Tracker
-    from facecast.corpus.reader import video_rate
-    from facecast.corpus.reader import iter_video
 
-    appearance, _ = fitting_appearance(model, model_path, None)
-    tracker = Tracker(model, FittingModel(model, appearance=appearance))
+    video = path if isinstance(path, VideoSource) else open_source(str(path), loop, speed)
+    try:
+        with blas_threads(threads):
+            appearance, _ = fitting_appearance(model, model_path, None)
+            fitting, where = fitting_model_for(model, model_path, appearance)
+            blas = blas_state()
+    except BaseException:
+        video.close()
+        raise
+    tracker = Tracker(model, fitting)
+    detect_faces(np.zeros((48, 48), np.uint8))   # the detector's cascade read now, not on frame 0
+    live = LiveTracking(where, blas)
+    budget = float(max_delay_s)
 
-    def frames():
-        for image in iter_video(path):
-            yield tracker.track(image).frame          # pts: the frame's index in the video
+    started = []
 
-    return live_source(model, frames(), kbps, Fraction(video_rate(path)), intra_seconds,
-                       frames_per_packet, Path(path).name)
+    def frames() -> Iterator:
+        started.append(True)
+        with blas_threads(threads), Capture(video, stop) as capture:
+            for captured in capture:
+                left = captured.time + budget - time.monotonic()
+                if left <= 0 and live.fitted:
+                    result = tracker.skip()                 # no time left: repeat, flagged
+                    live.skipped += 1
+                else:                                       # the first frame is always fitted
+                    result = tracker.track(captured.image, deadline=time.perf_counter() + left)
+                    live.fitted += 1
+                    live.cut_short += result.cut_short
+                    live.lost += result.lost
+                live.dropped = capture.dropped
+                live.captured(captured.index, captured.time)
+                # pts: the frame's index in the source (a dropped frame leaves a gap)
+                yield replace(result.frame, pts=captured.index)
+
+    tracked = frames()
+
+    def close() -> None:
+        tracked.close()             # ends the capture thread, which closes the video
+        if not started:
+            video.close()
+
+    source = live_source(model, tracked, kbps, video.rate, intra_seconds, frames_per_packet,
+                         video.name)
+    source.live, source.on_close = live, close
+    return source
 
 
 class Publisher:
@@ -191,6 +294,15 @@ class Publisher:
             if time.monotonic() >= deadline:
                 return
 
+    def _serve_models_until(self, done: threading.Event) -> None:
+        """The model service in a thread of its own (the only user of the ROUTER socket
+        meanwhile), for a tracked source: its sending loop waits on the video, and a
+        receiver's chunked fetch (one request at a time) would wait a frame per chunk."""
+        while not done.is_set():
+            self.serve_models(0.1)
+            if self.stop_event is not None and self.stop_event.is_set():
+                return
+
     def _envelope(self, kind: int, pts_offset: int) -> wire.Envelope:
         return wire.Envelope(kind, self.session, self._counter, time.time_ns() // 1000, pts_offset)
 
@@ -219,7 +331,26 @@ class Publisher:
         stop = stop or threading.Event()
         fps = float(source.header.rate)
         self.serve_models(warmup_s)
-        start, pts_offset, first_pts = time.monotonic(), 0, None
+        start = time.monotonic()
+        service_done, service = threading.Event(), None
+        if source.live is not None:
+            service = threading.Thread(target=self._serve_models_until, args=(service_done,),
+                                       name="facecast-model-service", daemon=True)
+            service.start()
+        try:
+            self._send_all(source, loop, speed, stop, fps, start)
+        finally:
+            if service is not None:
+                service_done.set()
+                service.join()
+        stats = dict(self.stats)
+        if source.live is not None:
+            stats["tracking"] = source.live.report()
+        return stats
+
+    def _send_all(self, source: Source, loop: bool, speed: float, stop: threading.Event,
+                  fps: float, start: float) -> None:
+        pts_offset, first_pts = 0, None
         while not stop.is_set():
             sent_any = False
             for packet in source.packets:
@@ -227,20 +358,23 @@ class Publisher:
                     break
                 if first_pts is None:
                     first_pts = packet.pts
-                due = start + (packet.send_time + pts_offset - first_pts) / fps / speed
-                # Paced by the clock; a live source slower than real time is sent as it comes.
-                self.serve_models(due - time.monotonic())
-                self.stats["late_s_max"] = max(self.stats["late_s_max"], time.monotonic() - due)
+                if source.live is None:
+                    due = start + (packet.send_time + pts_offset - first_pts) / fps / speed
+                    # Paced by the clock; a live source slower than real time is sent as it comes.
+                    self.serve_models(due - time.monotonic())
+                    self.stats["late_s_max"] = max(self.stats["late_s_max"], time.monotonic() - due)
+                # else a tracked source, paced by its video: sent as soon as encoded
                 if packet.intra:
                     self.send_header(source, pts_offset)
                 self.send_packet(packet, pts_offset)
+                if source.live is not None:
+                    source.live.sent(packet, time.monotonic())
                 sent_any = True
             if not loop or source.periods is None or not sent_any:
                 break
             pts_offset += source.periods
         if not stop.is_set():
             self.pub.send_multipart(wire.build_end_message(self._envelope(wire.END, pts_offset)))
-        return dict(self.stats)
 
     def close(self) -> None:
         self.pub.close(0)

@@ -37,6 +37,7 @@ SUBSYSTEM_ERRORS = {
     "facecast.enrol.detect": {"LandmarksExtraMissing": ("errors.FacecastError", "ImportError")},
     "facecast.enrol.label": {"LabelError": ("errors.FacecastError", "ValueError")},
     "facecast.net.sockets": {"NetError": ("errors.FacecastError", "OSError")},
+    "facecast.net.sources": {"SourceError": ("errors.FacecastError", "ValueError")},
     "facecast.net.models": {"ModelFetchError": ("facecast.net.sockets:NetError",)},
     "facecast.net.receiver": {"ForeignModelError": ("errors.FacecastError", "LookupError"),
                               "ModelPendingError": ("errors.FacecastError", "LookupError")},

@@ -31,11 +31,18 @@ always a model shape. (Matthews and Baker's per-vertex composition through the
 averaged triangle affines was tried first: with 15 shape modes it walked off.)
 A Gaussian prior on the shape weights (Bayesian AAM style, weight in gray levels
 squared) keeps the weakly seen modes of a small model from taking huge steps.
+
+The levels (``FitLevel``) are the costly part, two SVDs of the gray modes: about a
+second on one BLAS thread, tens of seconds with a thread pool on a loaded machine.
+``track/precompute.py`` keeps them beside the model file, so a tracker starts by
+reading them; ``FittingModel(..., levels=...)`` takes them as read.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import time
 
 import cv2
 import numpy as np
@@ -50,6 +57,9 @@ GRAY_WEIGHTS = np.array([0.299, 0.587, 0.114])
 
 # Shape weights are kept within this many standard deviations of the mean.
 SHAPE_LIMIT_SD = 3.0
+
+# FittingModel's defaults (see its docstring).
+STRIDES, N_SHAPE, N_APPEARANCE, BLUR, PRIOR_WEIGHT = (4, 2), (5, 15), (30, 100), 0.5, 100.0
 
 
 @dataclass(frozen=True)
@@ -90,6 +100,7 @@ class FitResult:
     residual: float            # rms gray error left after projecting out the appearance
     contrast: float            # rms gray deviation of the sampled patch about its mean
     iterations: int
+    cut_short: bool = False    # stopped at its deadline before converging (a live frame budget)
 
     @property
     def explained(self) -> float:
@@ -114,14 +125,19 @@ class FittingModel:
     prior_weight : weight of the Gaussian shape prior (gray levels squared).
     appearance : the gray appearance to fit (``appearance.corpus_appearance`` adds a
         ring beyond the face outline); default the facecast model's own, in gray.
+    levels : the levels already computed for these very arguments (``precompute``
+        reads them from the file beside the model and checks them); default: computed here.
     """
 
-    def __init__(self, model: Model, strides: tuple[int, ...] = (4, 2),
-                 n_shape: tuple[int, ...] = (5, 15), n_appearance: tuple[int, ...] = (30, 100),
-                 blur: float = 0.5, prior_weight: float = 100.0,
-                 appearance: "GrayAppearance | None" = None):
-        if not (len(strides) == len(n_shape) == len(n_appearance)) or not strides:
-            raise ValueError("strides, n_shape and n_appearance need one entry per level")
+    def __init__(self, model: Model, strides: tuple[int, ...] = STRIDES,
+                 n_shape: tuple[int, ...] = N_SHAPE, n_appearance: tuple[int, ...] = N_APPEARANCE,
+                 blur: float = BLUR, prior_weight: float = PRIOR_WEIGHT,
+                 appearance: "GrayAppearance | None" = None, *,
+                 levels: tuple[FitLevel, ...] | None = None):
+        # What the levels are a function of (with the model and the appearance): the cache key.
+        self.options = fitting_options(model, strides, n_shape, n_appearance, blur, prior_weight)
+        if levels is not None and len(levels) != len(strides):
+            raise ValueError(f"levels: {len(levels)} given for {len(strides)} strides")
         from facecast.model.segments import owns_pixels
 
         if owns_pixels(model):
@@ -149,9 +165,11 @@ class FittingModel:
             appearance = model_appearance(model)
         self.appearance = appearance
         self.reference_residual = appearance.residual
-        self.levels = tuple(
-            self._make_level(model, s, blur * s, min(ns, model.t_shape), na, appearance)
-            for s, ns, na in zip(strides, n_shape, n_appearance))
+        if levels is None:
+            levels = tuple(
+                self._make_level(model, s, blur * s, min(ns, model.t_shape), na, appearance)
+                for s, ns, na in zip(strides, n_shape, n_appearance))
+        self.levels = tuple(levels)
 
     # ------------------------------------------------------------------ construction
 
@@ -266,8 +284,12 @@ class FittingModel:
     # ------------------------------------------------------------------ fitting
 
     def fit(self, gray: np.ndarray, landmarks: np.ndarray,
-            iterations: int | tuple[int, ...] = 15) -> FitResult:
-        """Fit from ``landmarks`` (p, 2) on a gray float32 image; ``iterations`` per level."""
+            iterations: int | tuple[int, ...] = 15, deadline: float | None = None) -> FitResult:
+        """Fit from ``landmarks`` (p, 2) on a gray float32 image; ``iterations`` per level.
+
+        ``deadline`` (a ``time.perf_counter()`` value): no iteration starts after it, and
+        the result says ``cut_short`` if one was left undone (a live frame budget).
+        """
         if isinstance(iterations, int):
             iterations = (iterations,) * len(self.levels)
         landmarks = np.asarray(landmarks, np.float64)
@@ -277,11 +299,16 @@ class FittingModel:
         pyramid = ImagePyramid(gray, np.concatenate([lo - 0.3 * (hi - lo), hi + 0.3 * (hi - lo)]))
         pose, b = self.project_shape(landmarks)
         shape = self.shape(pose, b)
-        done = 0
+        done, cut_short = 0, False
         for level, n_iter in zip(self.levels, iterations):
+            if cut_short:
+                break
             image = pyramid.blurred(level.sigma * self.zoom(pose))
             ns = level.n_shape
             for _ in range(n_iter):
+                if deadline is not None and time.perf_counter() > deadline:
+                    cut_short = True
+                    break
                 sample = image.sample(level.positions(shape))
                 dp = (level.update @ (sample - level.template)).astype(np.float64)
                 dp += level.pull @ b[:ns]
@@ -297,11 +324,23 @@ class FittingModel:
         r = e - last.basis @ (last.basis.T @ e)
         residual = float(np.sqrt(np.mean(r * r)))
         contrast = float(np.std(sample))
-        return FitResult(shape, pose, b, residual, contrast, done)
+        return FitResult(shape, pose, b, residual, contrast, done, cut_short)
 
     def zoom(self, pose: np.ndarray) -> float:
         """Image pixels per reference pixel for a face of ``pose``."""
         return float(np.hypot(pose[0], pose[1]) / np.hypot(self._ref_pose[0], self._ref_pose[1]))
+
+
+def fitting_options(model: Model, strides: tuple[int, ...] = STRIDES,
+                    n_shape: tuple[int, ...] = N_SHAPE, n_appearance: tuple[int, ...] = N_APPEARANCE,
+                    blur: float = BLUR, prior_weight: float = PRIOR_WEIGHT) -> dict:
+    """FittingModel's options as plain values, shape modes capped at the model's (a cache key)."""
+    if not (len(strides) == len(n_shape) == len(n_appearance)) or not strides:
+        raise ValueError("strides, n_shape and n_appearance need one entry per level")
+    return {"strides": tuple(int(s) for s in strides),
+            "n_shape": tuple(min(int(ns), model.t_shape) for ns in n_shape),
+            "n_appearance": tuple(int(na) for na in n_appearance),
+            "blur": float(blur), "prior_weight": float(prior_weight)}
 
 
 class ImagePyramid:
