@@ -11,7 +11,7 @@ from facecast.cli import enrol, label, landmarks, net, perceptual, speech, track
 from facecast.cli.args import emit, fraction, key_value, number_in, positive_int
 from facecast.cli.codec import add_commands, add_eval_codec
 from facecast.cli.segments import add_eval as add_eval_segments
-from facecast.errors import FacecastError
+from facecast.errors import FacecastError, ModelError
 
 # Each area adds its own commands from its own module (tracking, network, speech,
 # perceptual test), so that the CLI is not one long file.
@@ -58,7 +58,10 @@ def _store_fitting_appearance(model, model_path, corpus, quiet: bool) -> None:
         # and the tracker's per-model matrices (MODEL.fit.npz), so the first serve starts warm
         from facecast.track.appearance import load_appearance, GROW
         from facecast.track.precompute import fitting_model_for
-        fitting_model_for(model, model_path, load_appearance(path, model.model_id, GROW))
+        try:
+            fitting_model_for(model, model_path, load_appearance(path, model.model_id, GROW))
+        except ModelError:
+            pass        # a model the tracker refuses (a MAM that owns the mouth) has none
         if not quiet:
             print(f"{path}: the tracker's fitting appearance", file=sys.stderr)
 
