@@ -13,12 +13,22 @@ out/bench/label.json).
     python benchmarks/bench_label.py --other ../shared/data/other-talkers   # no truth: timings
     python benchmarks/bench_label.py --corpus OTHER --names swiz3n --done 12  # one talker whose
         # landmarks come from elsewhere (``facecast landmarks``: dlib's) stand in for the labels
+    python benchmarks/bench_label.py --browser   # the page itself, in headless Chromium
+
+``--browser``: the scripted labeller of tests/test_label_page.py drags every point of
+``--done`` frames with the mouse (the page reloaded in the middle of frames 2 and
+``--done``/2 + 1); from the sixth frame on it records, before any correction, the nme of
+the points the page predicts (the model of all the frames done before it) and of the
+template; then ``rebuild``: the model of the points placed against the model of the saved
+labels read back, and of the placed points rounded to 1/1000 px (tests/test_label_page.py
+``rebuild_comparison``). Written to out/bench/label-browser.json.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -29,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import CORPUS, OUT, median, need_corpus
+from _common import CORPUS, OUT, ROOT, median, need_corpus
 
 
 def nme(points, truth) -> float:
@@ -53,6 +63,47 @@ def first_frame_seconds(labelling) -> dict:
         server.server_close()
 
 
+def browser_curve(args) -> int:
+    """The prediction curve as the page delivers it, from the browser test's labeller."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from facecast.corpus.reader import open_corpus, read_landmarks
+    from facecast.enrol.label import open_session
+    from test_label_page import CHROMIUM, _scripted_session, rebuild_comparison
+
+    if not CHROMIUM.exists():
+        sys.exit(f"--browser needs {CHROMIUM}")
+    root = need_corpus(args.corpus)
+    corpus = open_corpus(root, clips=args.clips)
+    truth = {c.name: read_landmarks(c).astype(np.float64) for c in corpus.clips}
+    work = Path(tempfile.mkdtemp(prefix="bench-label-browser-"))
+    try:
+        def factory():
+            return open_session([c.video for c in corpus.clips], work / "labels", args.frames,
+                                progress=False)
+
+        t0 = time.perf_counter()
+        placed, _, curve = _scripted_session(factory, lambda clip, frame: truth[clip][frame],
+                                             args.noise, 5, work, lambda *_: None,
+                                             total=args.done, reload_at=(1, args.done // 2))
+        seconds = time.perf_counter() - t0
+        rebuild = rebuild_comparison(placed, work / "labels", corpus, work / "models")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    result = {"corpus": str(root), "clips": [c.name for c in corpus.clips], "noise_px": args.noise,
+              "frames_labelled": args.done, "seconds": round(seconds, 1),
+              "load_avg": [round(x, 2) for x in os.getloadavg()],
+              "predicted_nme_max": round(max(r["predicted"] for r in curve), 4),
+              "predicted_nme_median": round(median([r["predicted"] for r in curve]), 4),
+              "template_nme_median": round(median([r["template"] for r in curve]), 4),
+              "curve": [{k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}
+                        for r in curve],
+              "rebuild": rebuild}
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / "label-browser.json").write_text(json.dumps(result, indent=1) + "\n")
+    print(json.dumps(result, indent=1))
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--corpus", type=Path, default=CORPUS)
@@ -66,7 +117,11 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--other", type=Path, default=None,
                    help="a folder of videos without landmarks: only preparation and first-frame times")
+    p.add_argument("--browser", action="store_true",
+                   help="the scripted labeller in headless Chromium (tests/test_label_page.py)")
     args = p.parse_args()
+    if args.browser:
+        return browser_curve(args)
 
     from facecast.corpus.reader import open_corpus, read_landmarks
     from facecast.enrol.label import open_session

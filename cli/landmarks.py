@@ -14,6 +14,8 @@ def cmd_landmarks(args) -> int:
 
     summary = write_landmarks_corpus(args.videos, args.output, copy=args.copy, face=args.face,
                                      progress=not args.quiet)
+    for source in summary["no_face"]:
+        print(f"{source}: no face found in any frame; left out of the corpus", file=sys.stderr)
     if args.json:
         emit(summary, True)
     else:

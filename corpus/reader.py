@@ -565,7 +565,12 @@ def _open_video(path: Path):
     if not container.streams.video:
         container.close()
         raise CorpusError(f"{path}: no video stream")
-    return container, container.streams.video[0]
+    stream = container.streams.video[0]
+    # FFmpeg conceals damage by default: an MPEG-1 file cut short decodes as a shorter
+    # clip without a word. A corpus must be whole (its landmarks count its frames), so
+    # damage is an error here, as it is for an MP4 cut short.
+    stream.codec_context.options = {"err_detect": "explode"}
+    return container, stream
 
 
 def _decode(path: Path, container, stream) -> Iterator[av.VideoFrame]:

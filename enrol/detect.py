@@ -444,12 +444,13 @@ def write_landmarks_corpus(videos, output, copy: bool = False, face: int | None 
     version = detector_version()
     predictor_path()
     detector: Detector | None = None
+    made = [p for p in (root, root / "video", root / "landmarks", root / "detect") if not p.exists()]
     for sub in ("video", "landmarks", "detect"):
         try:
             (root / sub).mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise CorpusError(f"{root / sub}: cannot make the folder: {exc.strerror or exc}") from None
-    clips = []
+    clips, faceless = [], []
     for number, source in enumerate(sources, 1):
         paths = _paths(root, source)
         try:
@@ -464,15 +465,35 @@ def write_landmarks_corpus(videos, output, copy: bool = False, face: int | None 
         label = f"landmarks {number}/{len(sources)} {source.stem}"
         points, scores = _detect_frames(detector, source, None, progress, label)
         found = np.isfinite(scores)
+        if not found.any():
+            # A clip with no face in any frame would be a corpus entry of NaN rows that every
+            # later command refuses; it is left out, named, and an error if nothing else is.
+            faceless.append((source, len(scores)))
+            continue
         record = {"format": RECORD_FORMAT, "clip": source.stem, **stamp, "frames": len(scores),
                   "detected": int(found.sum()), "face": face, "copy": copy,
-                  "median_confidence": float(np.median(scores[found])) if found.any() else None,
+                  "median_confidence": float(np.median(scores[found])),
                   "detector": version}
         _write_clip(paths, source, copy, points, scores, record)
         clips.append(_clip_summary(record, skipped=False))
+    if faceless and not clips:
+        _remove_empty_folders(root, made)
+        names = ", ".join(f"{source} ({n} frames)" for source, n in faceless)
+        raise CorpusError(f"{names}: no face found in any frame; nothing written "
+                          "(a frontal face must be in view: see the README's \"Your own talker\")")
     frames = sum(c["frames"] for c in clips)
     detected = sum(c["detected"] for c in clips)
     return {"output": str(root), "clips": len(clips),
             "written": sum(not c["skipped"] for c in clips),
             "skipped": sum(c["skipped"] for c in clips), "frames": frames, "detected": detected,
-            "detection_rate": detected / frames if frames else 0.0, "per_clip": clips}
+            "detection_rate": detected / frames if frames else 0.0, "per_clip": clips,
+            "no_face": [str(source) for source, _ in faceless]}
+
+
+def _remove_empty_folders(root: Path, made: list[Path]) -> None:
+    """Undo the folders this run made, where they are still empty."""
+    for folder in reversed(made):
+        try:
+            folder.rmdir()
+        except OSError:
+            pass
