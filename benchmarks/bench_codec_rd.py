@@ -185,13 +185,16 @@ def main() -> int:
         seconds += len(video) / FPS
         for model, label, it in zip(models, labels, items):
             _facecast_points(model, it.sequence, video, crop, args.kbps,
-                             {k: ours[(label, k)] for k in args.kbps}, unquantised[label])
+                             {k: ours[(label, k)] for k in args.kbps}, unquantised[label],
+                             {"frames_per_packet": args.frames_per_packet,
+                              "long_term": not args.no_long_term})
         for name in args.codecs:
             _conventional_points(name, crop, {v: theirs[(name, v)] for v in CODECS[name][3]})
         print(f"{clip.name}: done ({time.perf_counter() - started:.0f} s)", file=sys.stderr)
     curves, table = _rd_table(args, labels, ours, unquantised, theirs, seconds)
     codecs = [n for n in CODECS if n in table]
     out = {"benchmark": "codec_rd", "clips": len(corpus.clips), "seconds_of_video": round(seconds, 2),
+           "frames_per_packet": args.frames_per_packet, "long_term": not args.no_long_term,
            "crop": [CROP_W, CROP_H], "model_id": models[0].model_id, "t_combined": models[0].t_combined,
            "models": [{"label": la, "file": f, "model_id": m.model_id, "t_combined": m.t_combined}
                       for la, f, m in zip(labels, args.model, models)],
@@ -217,6 +220,11 @@ def _parse_args() -> argparse.Namespace:
     ap.add_argument("-o", "--output", default=str(ROOT / "out" / "bench" / "codec_rd"),
                     help="writes OUTPUT.json and OUTPUT.png")
     ap.add_argument("--replot", action="store_true", help="only redraw OUTPUT.png from OUTPUT.json")
+    ap.add_argument("--frames-per-packet", type=int, default=None,
+                    help="facecast's packets (default: the plan's, one packet an intra period)")
+    ap.add_argument("--no-long-term", action="store_true",
+                    help="version 1 even with packets shorter than the intra period (the cost of "
+                         "long-term prediction, spec/bitstream.md version 2)")
     return ap.parse_args()
 
 
@@ -256,13 +264,13 @@ def _crop_of(item, video: list[np.ndarray]) -> _Crop:
 
 
 def _facecast_points(model, seq, video: list[np.ndarray], crop: _Crop, kbps_list: list[float],
-                     pools: dict[float, Pool], unquantised: Pool) -> None:
+                     pools: dict[float, Pool], unquantised: Pool, plan: dict) -> None:
     """Pool one clip's unquantised render and, per rate, its decoded faces (and bytes)."""
     for p, i in crop.index.items():
         plain = crop.cut(render(model, seq.pose[i], seq.c[i], video[p]))
         unquantised.add(crop.crops[p], plain, crop.masks[p])
     for kbps in kbps_list:
-        settings, schedule = plan_two_pass(model, kbps, seq)
+        settings, schedule = plan_two_pass(model, kbps, seq, **plan)
         _, packets = encode_all(settings, seq.frames(), schedule)
         data = stream_bytes(settings.header, packets)
         header, packet_bytes = split_stream(data)

@@ -12,6 +12,13 @@ Frames are buffered into packets of up to ``frames_per_packet`` consecutive
 frames; a packet ends early at an intra frame (every ``intra_interval`` frames),
 at a gap in pts, or at the flush. The encoder never changes its input.
 
+Long-term prediction (a version-2 header, ``header.long_term``): an intra packet
+comes every ``ref_spacing`` packets, and every packet between codes its first
+frame from the intra packet's last frame (a long-term packet), so a packet lost
+costs its own frames only; ``recovery_interval`` n > 1 makes only every n-th of
+them long-term and the others predicted from the packet before (cheaper; a loss
+then costs the frames up to the next long-term packet).
+
 Rate: if ``settings.budget_bytes`` is set, no sliding second ever holds more
 stream-file bytes than that. Packets count at their send time (``Packet.send_time``:
 the pts of their last frame, or, for a stream's short last packet, one packet
@@ -24,7 +31,9 @@ packet is coded predicted and the next one is intra); then the packet is sent
 as "hold the last frame" (all residuals zero); only if even that does not fit
 is it dropped (its frames are lost; the next packet codes the pts gap).
 A ``q_schedule`` (ratecontrol.fit_windows) can coarsen chosen packets in advance,
-which is how a two-pass encoder spreads that cost instead.
+which is how a two-pass encoder spreads that cost instead. In a long-term stream a
+packet's scheduled offset adds to its reference's q (which a regular long-term packet
+keeps at no cost), so coarsening an intra packet coarsens its whole interval.
 """
 
 from __future__ import annotations
@@ -34,7 +43,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from facecast.codec import entropy
-from facecast.codec.bitstream import (CTX_FRAMES, CTX_GAP, CTX_Q_CHANGE, CTX_SEGMENT_OPEN, MAX_FRAMES_PER_PACKET, N_POSE, PTS_K, VALUE_LIMIT, Packet, StreamHeader, StreamTables, component_names, initial_contexts)
+from facecast.codec.bitstream import (CTX_FRAMES, CTX_GAP, CTX_Q_CHANGE, CTX_SEGMENT_OPEN, INTRA, LONG_TERM,
+                                      MAX_FRAMES_PER_PACKET, N_POSE, P_LONG_TERM, P_REGULAR, PREDICTED,
+                                      PTS_K, VALUE_LIMIT, Packet, Reference, StreamHeader,
+                                      StreamTables, component_names, expected_pts, initial_contexts)
 from facecast.params import FrameParams
 from facecast.codec.quantise import STEP_CODES, reconstruct
 from facecast.errors import BitstreamError
@@ -62,6 +74,13 @@ class EncoderSettings:
     rdo: float = 0.0
     budget_bytes: int | None = None    # stream-file bytes allowed in any sliding second
     meta: dict = field(default_factory=dict)   # the plan that chose these (informative)
+    # With long-term prediction: of the packets after an intra packet, every n-th is
+    # long-term and the others predicted (1: all long-term, the most robust).
+    recovery_interval: int = 1
+    # With long-term prediction: send each intra packet again, unchanged, after the n-th
+    # packet that follows it (0: never), so that losing one copy costs little; n must be
+    # below ref_spacing - 1, so that the repeat comes before the next intra packet.
+    repeat_intra: int = 0
 
     def __post_init__(self):
         if not 1 <= self.frames_per_packet <= MAX_FRAMES_PER_PACKET:
@@ -73,6 +92,18 @@ class EncoderSettings:
             raise BitstreamError(f"rounding: {self.rounding}, must be in [0, 1]")
         if not self.rdo >= 0.0:
             raise BitstreamError(f"rdo: {self.rdo}, must be >= 0")
+        if isinstance(self.recovery_interval, bool) or not isinstance(self.recovery_interval, int) \
+                or self.recovery_interval < 1:
+            raise BitstreamError(f"recovery_interval: {self.recovery_interval!r}, must be a whole "
+                                 "number >= 1")
+        lt = self.header.long_term
+        if isinstance(self.repeat_intra, bool) or not isinstance(self.repeat_intra, int) \
+                or self.repeat_intra < 0:
+            raise BitstreamError(f"repeat_intra: {self.repeat_intra!r}, must be a whole number >= 0")
+        if self.repeat_intra and (lt is None or self.repeat_intra > lt.ref_spacing - 2):
+            most = "a version-1 stream has none" if lt is None else f"at most {lt.ref_spacing - 2}"
+            raise BitstreamError(f"repeat_intra: {self.repeat_intra} packets; {most} (the repeat "
+                                 "must come before the next intra packet)")
 
 
 @dataclass
@@ -106,6 +137,10 @@ class Encoder:
         self._buffer: list[tuple[int, np.ndarray, tuple[bool, ...]]] = []
         self._buffer_intra = False
         self._last_intra_pts: int | None = None       # of the last intra packet sent
+        self._since_intra = 0                           # packets sent since it
+        self._reference: Reference | None = None        # its last frame, as a decoder holds it
+        self._last_intra_packet: Packet | None = None   # what repeat_intra sends again
+        self._last_kind = INTRA
         self._last_input_pts: int | None = None
         self._last_send_pts: int | None = None
         self._seq = 0
@@ -129,9 +164,12 @@ class Encoder:
             return self._flush(final=True)
         pts, values, opens = self._check_frame(frame)
         out = []
+        # A packet holds consecutive frames and one intra frame; with long-term prediction
+        # intra packets come every ref_spacing packets, so none is cut short for one.
         if self._buffer and (pts != self._buffer[-1][0] + 1
-                             or (not self._buffer_intra and self._intra_due(pts))):
-            out += self._flush()           # a packet holds consecutive frames and one intra frame
+                             or (not self._buffer_intra and self.header.long_term is None
+                                 and self._intra_due(pts))):
+            out += self._flush()
         if not self._buffer:
             # No state (the start, or a dropped intra packet): this packet must be intra.
             self._buffer_intra = self._state is None or self._intra_due(pts)
@@ -141,7 +179,21 @@ class Encoder:
         return out
 
     def _intra_due(self, pts: int) -> bool:
-        return self._last_intra_pts is None or pts - self._last_intra_pts >= self.settings.intra_interval
+        """Whether the packet starting at ``pts`` should be intra."""
+        if self._last_intra_pts is None:
+            return True
+        if self.header.long_term is not None:      # counted in packets (spec: ref_spacing)
+            return self._since_intra + 1 >= self.header.long_term.ref_spacing
+        return pts - self._last_intra_pts >= self.settings.intra_interval
+
+    def _predicted_kind(self) -> int:
+        """How the next packet predicts if it is not intra: LONG_TERM where the spec allows
+        it (fewer than ref_spacing packets after the reference) and the settings ask."""
+        lt = self.header.long_term
+        distance = self._since_intra + 1
+        if lt is None or self._reference is None or distance >= lt.ref_spacing:
+            return PREDICTED
+        return LONG_TERM if distance % self.settings.recovery_interval == 0 else PREDICTED
 
     def _check_frame(self, frame: FrameParams) -> tuple[int, np.ndarray, tuple[bool, ...]]:
         pts = frame.pts
@@ -187,7 +239,35 @@ class Encoder:
             # rather than early keeps it out of the second its predecessors fill.
             send_pts = max(send_pts, self._last_send_pts + self.settings.frames_per_packet)
         packet = self._emit(frames, intra, send_pts)
-        return [packet] if packet is not None else []
+        if packet is None:
+            return []
+        if packet.intra:
+            self._last_intra_packet = packet
+        # The repeat goes out just before the packet after the repeat_intra-th one, and only
+        # if that packet is not predicted: decoding the repeat resets a decoder's state,
+        # which a predicted packet would need.
+        repeat = self.settings.repeat_intra
+        if repeat and not packet.intra and self._since_intra == repeat + 1 \
+                and self._last_kind != PREDICTED:
+            again = self._repeat(packet.send_pts)
+            return [packet] if again is None else [again, packet]
+        return [packet]
+
+    def _repeat(self, send_pts: int) -> Packet | None:
+        """The last intra packet again (repeat_intra), sent with the packet before it, if the
+        rate budget has room; else nothing (counted in stats["repeats_skipped"])."""
+        original = self._last_intra_packet
+        size = stream_file_bytes(len(original.data))
+        send_time = send_pts / self.rate
+        if self.settings.budget_bytes is not None and \
+                size > self.settings.budget_bytes - self._window_used(send_time):
+            self.stats["repeats_skipped"] = self.stats.get("repeats_skipped", 0) + 1
+            return None
+        self._sent.append((send_time, size))
+        self.stats["repeats"] = self.stats.get("repeats", 0) + 1
+        self.stats["bytes"] += len(original.data)
+        return Packet(data=original.data, seq=original.seq, pts=original.pts, intra=True,
+                      n_frames=original.n_frames, send_pts=send_pts, repeat=True)
 
     def _window_used(self, send_time: float) -> int:
         """Stream-file bytes already sent in the second ending at ``send_time``."""
@@ -205,29 +285,44 @@ class Encoder:
         if s.budget_bytes is not None:
             allowed = s.budget_bytes - self._window_used(send_time)
         # Coarser steps first; an intra frame that cannot fit is postponed (the
-        # packet is coded predicted, and the next one is intra); then hold; then drop.
+        # packet is coded predicted, and the next one is intra); then hold (predicted
+        # from the packet before, all residuals zero); then drop.
         q_max = STEP_CODES - 1 - int(self.tables.step_codes.max())   # the coarsest q there is
-        q0 = min(self.q_schedule.get(frames[0][0], 0), q_max)
+        scheduled = self.q_schedule.get(frames[0][0], 0)
+        q0 = min(scheduled, q_max)
         plain = sorted({min(q0 + dq, q_max) for dq in (0, *RETRY_Q_STEPS)})
+        other = self._predicted_kind()
+        # A long-term packet's q counts from its reference's, which it keeps for free.
+        q_other = min(scheduled + self._reference.q, q_max) if other == LONG_TERM else q0
+        other_q = sorted({min(q_other + dq, q_max) for dq in (0, *RETRY_Q_STEPS)})
         if intra and self._state is not None:
-            attempts = ([(True, dq, False) for dq in plain] + [(False, dq, False) for dq in plain]
-                        + [(False, q0, True), (False, plain[-1], True)])
+            attempts = ([(INTRA, dq, False) for dq in plain] + [(other, dq, False) for dq in other_q]
+                        + [(PREDICTED, q0, True), (PREDICTED, plain[-1], True)])
+        elif intra:
+            attempts = [(INTRA, dq, False) for dq in plain] + [(INTRA, q0, True), (INTRA, plain[-1], True)]
         else:
-            attempts = ([(intra, dq, False) for dq in plain]
-                        + [(intra, q0, True), (intra, plain[-1], True)])
-        for n, (as_intra, dq, hold) in enumerate(attempts):
-            data, state, recon = self._encode_packet(frames, as_intra, dq, hold)
+            attempts = ([(other, dq, False) for dq in other_q]
+                        + [(PREDICTED, q0, True), (PREDICTED, plain[-1], True)])
+        for n, (kind, dq, hold) in enumerate(attempts):
+            data, state, recon = self._encode_packet(frames, kind, dq, hold)
             if allowed is None or stream_file_bytes(len(data)) <= allowed:
                 self.stats["retries"] += int(n > 0 and not hold)
                 self.stats["holds"] += int(hold)
-                self.stats["intra_postponed"] += int(intra and not as_intra)
+                self.stats["intra_postponed"] += int(intra and kind != INTRA)
                 break
         else:
             self.stats["dropped_frames"] += len(frames)
             return None
-        intra = as_intra
+        intra = kind == INTRA
         if intra:
             self._last_intra_pts = frames[0][0]
+            self._since_intra = 0
+            self._reference = Reference(state.previous, state.last_pts, len(frames), state.q,
+                                        self._seq, state.was_open)
+        else:
+            self._since_intra += 1
+        self.stats["long_term"] = self.stats.get("long_term", 0) + int(kind == LONG_TERM)
+        self._last_kind = kind
         self._state = state
         for (pts, _, _), r in zip(frames, recon):
             self.reconstructions[pts] = r
@@ -253,44 +348,60 @@ class Encoder:
                 v[j] = vj
             entropy.encode_residual(enc, probs, base[j], rice[j], vj)
 
-    def _encode_packet(self, frames, intra: bool, dq: int, hold: bool):
-        """(bytes, state after, reconstructions) of ``frames``; the encoder's state is untouched."""
+    def _encode_packet(self, frames, kind: int, dq: int, hold: bool):
+        """(bytes, state after, reconstructions) of ``frames`` coded as a packet of ``kind``
+        (INTRA, PREDICTED or LONG_TERM); the encoder's state is untouched."""
         t, s = self.tables, self.settings
         state = self._state
         enc = entropy.RangeEncoder()
-        enc.out.append((0x80 if intra else 0) | self._seq)
+        enc.out.append((0x80 if kind == INTRA else 0) | self._seq)
         first_pts = frames[0][0]
-        if intra:
+        q = dq
+        code_frames = True
+        if kind == INTRA:
             probs = initial_contexts()
-            q = dq
             entropy.encode_exp_golomb_k(enc, first_pts, PTS_K)
             entropy.encode_signed(enc, q)
             previous = t.intra_origin
             was_open = (False,) * len(t.segment_slices)
+        elif kind == LONG_TERM:
+            ref = self._reference
+            enc.fixed(0, P_LONG_TERM)
+            probs = initial_contexts()
+            expected = expected_pts(ref.last_pts, ref.n_frames, self._since_intra + 1)
+            regular = len(frames) == ref.n_frames and first_pts == expected and q == ref.q
+            enc.fixed(0 if regular else 1, P_REGULAR)
+            if not regular:
+                entropy.encode_signed(enc, first_pts - expected)
+                entropy.encode_signed(enc, q - ref.q)
+            code_frames = not regular
+            previous, was_open = ref.values, ref.was_open
         else:
+            if self.header.long_term is not None:
+                enc.fixed(1, P_LONG_TERM)
             probs = list(state.contexts)
             gap = first_pts - state.last_pts - 1
             enc.bit(probs, CTX_GAP, int(gap > 0))
             if gap > 0:
                 entropy.encode_exp_golomb(enc, gap - 1)
-            q = dq
             enc.bit(probs, CTX_Q_CHANGE, int(q != state.q))
             if q != state.q:
                 entropy.encode_signed(enc, q - state.q)
             previous = state.previous
             was_open = state.was_open
-        entropy.encode_tree(enc, probs, CTX_FRAMES, len(frames) - 1, 4)
+        if code_frames:
+            entropy.encode_tree(enc, probs, CTX_FRAMES, len(frames) - 1, 4)
         steps = t.steps(q)
         offset = t.offset
         core = range(t.n_core)
         recon = []
         for f, (_, x, now_open) in enumerate(frames):
-            first_intra = intra and f == 0
-            held = hold and not first_intra
+            mode = kind if f == 0 else PREDICTED
+            held = hold and mode == PREDICTED
             if held:
                 now_open = was_open            # hold the last frame: segments stay as they were
-            mask = t.predicted_mask(first_intra, was_open, now_open)
-            predicted = np.where(mask, t.rho * previous, t.intra_origin)
+            modes = t.modes(mode, was_open, now_open)
+            predicted = t.predict(modes, previous)
             r = (x - predicted) / steps
             if held:
                 v = np.zeros(len(x), dtype=np.int64)
@@ -299,16 +410,14 @@ class Encoder:
                 v = (np.sign(r) * np.floor(np.abs(r) + offset + rounding)).astype(np.int64)
                 np.clip(v, -INDEX_LIMIT, INDEX_LIMIT, out=v)
             v *= t.coded_mask(now_open)
-            base = t.intra_base if first_intra else t.pred_base
-            rice = t.intra_rice if first_intra else t.pred_rice
+            base, rice = t.coding(mode)
             self._code_residuals(enc, probs, core, base, rice, r, v, offset, held)
             for seg, (lo, hi) in enumerate(t.segment_slices):
                 if hi == lo:
                     continue                   # not carried: no flag (spec, "Packet")
                 enc.bit(probs, CTX_SEGMENT_OPEN + seg, int(now_open[seg]))
                 if now_open[seg]:
-                    base = t.pred_base if mask[lo] else t.intra_base
-                    rice = t.pred_rice if mask[lo] else t.intra_rice
+                    base, rice = t.coding(int(modes[lo]))
                     self._code_residuals(enc, probs, range(lo, hi), base, rice, r, v, offset, held)
             previous = reconstruct(predicted, v, steps, offset) * t.coded_mask(now_open)
             recon.append(previous)

@@ -116,6 +116,21 @@ class RangeEncoder:
             self.low = (self.low << 8) & MASK32
             self.range <<= 8
 
+    def fixed(self, bit: int, p: int) -> None:
+        """Code ``bit`` at the constant probability ``p`` (P(0) in units of 2**-16): no context."""
+        bound = (self.range >> PROB_BITS) * p
+        if bit:
+            self.low += bound
+            self.range -= bound
+            if self.low > MASK32:
+                self._carry()
+        else:
+            self.range = bound
+        while self.range < TOP:
+            self.out.append(self.low >> 24)
+            self.low = (self.low << 8) & MASK32
+            self.range <<= 8
+
     def bypass_bits(self, value: int, n: int) -> None:
         """The ``n`` low bits of ``value``, most significant first."""
         for j in range(n - 1, -1, -1):
@@ -194,6 +209,20 @@ class RangeDecoder:
 
     def bypass(self) -> int:
         bound = (self.range >> PROB_BITS) * PROB_HALF
+        if self.code < bound:
+            self.range = bound
+            bit = 0
+        else:
+            self.code -= bound
+            self.range -= bound
+            bit = 1
+        while self.range < TOP:
+            self._shift()
+        return bit
+
+    def fixed(self, p: int) -> int:
+        """A decision at the constant probability ``p``: no context read or adapted."""
+        bound = (self.range >> PROB_BITS) * p
         if self.code < bound:
             self.range = bound
             bit = 0

@@ -36,9 +36,10 @@ from fractions import Fraction
 
 import numpy as np
 
-from facecast.codec.bitstream import N_POSE, SegmentCoding, StreamHeader, segment_variances_of
+from facecast.codec.bitstream import (MAX_REF_SPACING, MIN_REF_SPACING, N_POSE, LongTermCoding,
+                                      SegmentCoding, StreamHeader, segment_variances_of)
 from facecast.codec.encoder import EncoderSettings, encode_all, stream_file_bytes
-from facecast.codec.quantise import (OFFSET_UNIT, RHO, STEP_TABLE, class_of_spread,
+from facecast.codec.quantise import (N_CLASSES, OFFSET_UNIT, RHO, STEP_TABLE, class_of_spread,
                                      nearest_step_code)
 from facecast.errors import BitstreamError
 from facecast.params import Sequence
@@ -47,6 +48,10 @@ from facecast.params import Sequence
 # components (slow head and jaw motion) drift, the rest are nearly white at 25 fps.
 DEFAULT_RHO_CODES = (3, 3, 3, 2, 2, 2, 2, 2, 1, 1)
 DEFAULT_RHO_CODE = 1
+# The same for long-term prediction (from a frame 1 to 12 frames back), measured on
+# GRID s1 (benchmarks/loss_notes.md): only the slowest components gain from it.
+DEFAULT_LTR_RHO_CODES = (3, 3, 2, 2, 1, 1)
+DEFAULT_LTR_RHO_CODE = 0
 DEFAULT_OFFSET_CODE = 4            # reconstruct nonzero indices 1/16 step nearer zero
 DEFAULT_RDO = 1.5                  # the encoder's RD multiplier (about 2 ln 2 in theory, tuned)
 RATE_MARGIN = 0.995                # aim this far below the target: a two-pass plan measures its rate exactly
@@ -199,32 +204,95 @@ def pose_statistics(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return poses.mean(axis=0), poses.std(axis=0), diff_sd
 
 
-def fit_rho_codes(sample: list[Sequence], n_c: int) -> tuple[int, ...]:
-    """Each c component's predictor: the RHO minimising the sample's prediction error."""
-    codes = []
-    for i in range(n_c):
-        cur = np.concatenate([s.c[1:, i] for s in sample if len(s.c) > 1])
-        prev = np.concatenate([s.c[:-1, i] for s in sample if len(s.c) > 1])
-        err = [float(((cur - r * prev) ** 2).sum()) for r in RHO]
-        codes.append(int(np.argmin(err)))
-    return tuple(codes)
+def _lagged_pairs(series: list[np.ndarray], lags) -> tuple[np.ndarray, np.ndarray]:
+    """(current, earlier) rows of every sequence in ``series`` at each lag, stacked."""
+    cur, prev = [], []
+    for x in series:
+        for lag in lags:
+            if len(x) > lag:
+                cur.append(x[lag:])
+                prev.append(x[:-lag])
+    if not cur:
+        return np.zeros((0,) + series[0].shape[1:]), np.zeros((0,) + series[0].shape[1:])
+    return np.concatenate(cur), np.concatenate(prev)
 
 
-def fit_segment_rho_codes(sample: list[Sequence], segment_sizes) -> tuple[tuple[int, ...], ...]:
-    """Each segment weight's predictor, from consecutive frames where the segment is open."""
+def fit_rho_codes(sample: list[Sequence], n_c: int, lags=(1,)) -> tuple[int, ...]:
+    """Each c component's predictor: the RHO minimising the sample's prediction error
+    from the frame ``lag`` before, over ``lags`` (1: the frame before)."""
+    cur, prev = _lagged_pairs([s.c[:, :n_c] for s in sample], lags)
+    err = np.array([((cur - r * prev) ** 2).sum(axis=0) for r in RHO])
+    return tuple(int(i) for i in err.argmin(axis=0)[:n_c])
+
+
+def fit_segment_rho_codes(sample: list[Sequence], segment_sizes, lags=(1,),
+                          default: int = DEFAULT_RHO_CODE) -> tuple[tuple[int, ...], ...]:
+    """Each segment weight's predictor, from pairs of frames ``lag`` apart where the
+    segment is open in both."""
     out = []
     for s, size in enumerate(segment_sizes):
-        pairs = [(seq.segments[k - 1][s], seq.segments[k][s]) for seq in sample if seq.segments
-                 for k in range(1, len(seq.segments))
-                 if seq.segments[k - 1][s] is not None and seq.segments[k][s] is not None]
+        pairs = [(seq.segments[k - lag][s], seq.segments[k][s]) for seq in sample if seq.segments
+                 for lag in lags for k in range(lag, len(seq.segments))
+                 if seq.segments[k - lag][s] is not None and seq.segments[k][s] is not None]
         if not pairs:
-            out.append((DEFAULT_RHO_CODE,) * size)
+            out.append((default,) * size)
             continue
         prev = np.array([np.asarray(p, np.float64)[:size] for p, _ in pairs])
         cur = np.array([np.asarray(c, np.float64)[:size] for _, c in pairs])
         err = np.array([((cur - r * prev) ** 2).sum(axis=0) for r in RHO])
         out.append(tuple(int(i) for i in err.argmin(axis=0)))
     return tuple(out)
+
+
+def long_term_lags(ref_spacing: int, frames_per_packet: int) -> list[int]:
+    """Frames from the reference (an intra packet's last frame) to the first frame of each
+    long-term packet after it, when every packet holds ``frames_per_packet`` frames."""
+    return [(d - 1) * frames_per_packet + 1 for d in range(1, ref_spacing)]
+
+
+@dataclass(frozen=True)
+class LongTermPlan:
+    """What a plan knows of long-term prediction before it picks the steps."""
+
+    ref_spacing: int
+    pose_sd: np.ndarray                 # spread of the pose's change from the reference
+    rho_codes: tuple[int, ...]          # one per c component of the model
+    segment_rho_codes: tuple[tuple[int, ...], ...] = ()
+
+
+def plan_long_term(model, sample: list[Sequence] | None, intra_interval: int,
+                   frames_per_packet: int) -> LongTermPlan | None:
+    """Long-term prediction for packets of ``frames_per_packet`` frames and an intra packet
+    every ``intra_interval`` frames; None if every packet is intra anyway."""
+    spacing = min(-(-intra_interval // frames_per_packet), MAX_REF_SPACING)
+    if spacing < MIN_REF_SPACING:
+        return None
+    lags = long_term_lags(spacing, frames_per_packet)
+    seg_sizes = [min(255, len(v)) for v in segment_variances_of(model)]
+    if sample:
+        cur, prev = _lagged_pairs([s.pose for s in sample], lags)
+        pose_sd = (cur - prev).std(axis=0) + 1e-9 if len(cur) > 1 else pose_statistics(model)[1]
+        rho = fit_rho_codes(sample, model.t_combined, lags)
+        seg_rho = fit_segment_rho_codes(sample, seg_sizes, lags, DEFAULT_LTR_RHO_CODE)
+    else:
+        pose_sd = _training_pose_change(model, lags)
+        rho = tuple(DEFAULT_LTR_RHO_CODES[i] if i < len(DEFAULT_LTR_RHO_CODES) else DEFAULT_LTR_RHO_CODE
+                    for i in range(model.t_combined))
+        seg_rho = tuple((DEFAULT_LTR_RHO_CODE,) * n for n in seg_sizes)
+    return LongTermPlan(spacing, np.asarray(pose_sd, np.float64), rho, seg_rho)
+
+
+def _training_pose_change(model, lags) -> np.ndarray:
+    """Spread of the training poses' change over ``lags`` frames of the same clip."""
+    poses, refs = model.training_poses, model.training_frames
+    if poses is None or len(poses) < 2:
+        return pose_statistics(model)[2] * np.sqrt(np.mean(lags))
+    diffs = []
+    for lag in lags:
+        same = (refs[lag:, 0] == refs[:-lag, 0]) & (refs[lag:, 1] == refs[:-lag, 1] + lag)
+        diffs.append((poses[lag:] - poses[:-lag])[same])
+    diffs = np.concatenate(diffs)
+    return diffs.std(axis=0) if len(diffs) > 1 else pose_statistics(model)[1]
 
 
 def _flat_segments(frame_segments, sizes) -> np.ndarray:
@@ -289,7 +357,8 @@ def allocate(weights: np.ndarray, variances: np.ndarray, theta: float,
 def make_settings(model, allocation: Allocation, rate: Fraction, pose_mean, pose_sd, pose_diff_sd,
                   rho_codes, intra_interval: int, frames_per_packet: int, rounding: float,
                   offset_code: int, budget_bytes: int | None, meta: dict,
-                  segment_rho_codes=()) -> EncoderSettings:
+                  segment_rho_codes=(), long_term: LongTermPlan | None = None,
+                  recovery_interval: int = 1, repeat_intra: int = 0) -> EncoderSettings:
     if not model.model_id:
         raise BitstreamError("model_id: the model has none; a stream names its model by the id "
                              "save_model gives it, so save (or load) the model first")
@@ -304,11 +373,20 @@ def make_settings(model, allocation: Allocation, rate: Fraction, pose_mean, pose
                               for s, st in zip(pose_diff_sd, pose_steps)),
         offset_code=offset_code, rho_codes=tuple(rho_codes[:allocation.n_c]),
         segments=tuple(SegmentCoding(code, tuple(rho[:n])) for n, code, rho in
-                       zip(allocation.segment_n, allocation.segment_step_codes, segment_rho_codes)))
+                       zip(allocation.segment_n, allocation.segment_step_codes, segment_rho_codes)),
+        long_term=None if long_term is None else LongTermCoding(
+            ref_spacing=long_term.ref_spacing,
+            pose_classes=tuple(min(class_of_spread(float(s) / st), N_CLASSES - 1)
+                               for s, st in zip(long_term.pose_sd, pose_steps)),
+            rho_codes=tuple(long_term.rho_codes[:allocation.n_c]),
+            segment_rho_codes=tuple(tuple(rho[:n]) for n, rho in
+                                    zip(allocation.segment_n, long_term.segment_rho_codes))))
     return EncoderSettings(header=header, variances=np.asarray(model.combined_variances),
                            segment_variances=segment_variances_of(model),
                            intra_interval=intra_interval, frames_per_packet=frames_per_packet,
-                           rounding=rounding, budget_bytes=budget_bytes, meta=meta)
+                           rounding=rounding, budget_bytes=budget_bytes, meta=meta,
+                           recovery_interval=recovery_interval,
+                           repeat_intra=repeat_intra if long_term is not None else 0)
 
 
 def measure_sample(settings: EncoderSettings, sample: list[Sequence],
@@ -347,7 +425,8 @@ def measure_sample(settings: EncoderSettings, sample: list[Sequence],
 def plan_stream(model, kbps: float, rate: Fraction | float = 25, sample: list[Sequence] | None = None,
                 intra_seconds: float = 0.5, frames_per_packet: int | None = None,
                 rounding: float = 0.35, offset_code: int = DEFAULT_OFFSET_CODE,
-                hold_rate: bool = True, rdo: float = DEFAULT_RDO) -> EncoderSettings:
+                hold_rate: bool = True, rdo: float = DEFAULT_RDO, long_term: bool = True,
+                recovery_interval: int = 1, repeat_intra: int = 0) -> EncoderSettings:
     """Encoder settings for ``kbps`` (stream-file kbit/s, header included).
 
     Parameters
@@ -362,6 +441,14 @@ def plan_stream(model, kbps: float, rate: Fraction | float = 25, sample: list[Se
     hold_rate : enforce the budget over every sliding second (encoder.Encoder).
     rdo : the encoder's rate-distortion multiplier (0: a plain dead zone of
         ``rounding`` instead). Either is the plan's fine rate control.
+    long_term : predict the packets between intra packets from the last intra packet
+        (a version-2 stream; a lost packet then costs its own frames only) rather than
+        each from the one before (version 1: a loss costs every frame to the next
+        intra packet). Moot when every packet is intra.
+    recovery_interval : with long_term, only every n-th packet after an intra packet
+        predicts from it, the others from the packet before.
+    repeat_intra : with long_term, send each intra packet again after the n-th packet
+        that follows it (0: never); its bytes count in the rate like any packet's.
     """
     if not kbps > 0:
         raise ValueError(f"kbps: {kbps!r}, must be positive")
@@ -375,6 +462,7 @@ def plan_stream(model, kbps: float, rate: Fraction | float = 25, sample: list[Se
     seg_weights = segment_distortion_weights(model)
     seg_rho = fit_segment_rho_codes(sample or [], [min(255, len(v)) for v in seg_var])
     pose_mean, pose_sd, pose_diff_sd, rho_codes = _pose_and_predictors(model, sample)
+    lt_plan = plan_long_term(model, sample, intra_interval, frames_per_packet) if long_term else None
     variances = np.concatenate([pose_sd ** 2, model.combined_variances])
     budget = int(kbps * 1000 / 8) if hold_rate else None
     target = kbps * RATE_MARGIN
@@ -387,7 +475,7 @@ def plan_stream(model, kbps: float, rate: Fraction | float = 25, sample: list[Se
                 "predicted_distortion_mse": alloc.distortion}
         s = make_settings(model, alloc, rate, pose_mean, pose_sd, pose_diff_sd, rho_codes,
                           intra_interval, frames_per_packet, rnd, offset_code, budget_bytes, meta,
-                          seg_rho)
+                          seg_rho, lt_plan, recovery_interval, repeat_intra)
         return EncoderSettings(**{**s.__dict__, "rdo": mu})
 
     def measure(theta: float, f: float) -> tuple[float, float]:
@@ -526,6 +614,20 @@ def gaussian_kbps(settings: EncoderSettings, weights, variances, pose_diff_sd) -
         pred += 0.5
     p = 1.0 / settings.intra_interval
     bits_per_frame = p * intra + (1 - p) * pred
+    lt = h.long_term
+    if lt is not None:
+        # Each long-term packet's first frame predicts from the reference: pose at the
+        # spread its class stands for, c by its long-term predictor (segments as predicted).
+        ltr_rho = np.array([RHO[r] for r in lt.rho_codes])
+        ltr_sd = np.concatenate([[2.0 ** ((z - 8) / 2) * st for z, st in zip(lt.pose_classes, steps)],
+                                 sd[N_POSE:] * np.sqrt(np.maximum(1 - ltr_rho ** 2, 0.04))])
+        ltr = pred + sum(quantised_gaussian_bits(s / st, settings.rounding, offset)
+                         - quantised_gaussian_bits(i / st, settings.rounding, offset)
+                         for s, i, st in zip(ltr_sd, innovation, steps))
+        fpp = settings.frames_per_packet
+        p_intra = 1.0 / (lt.ref_spacing * fpp)
+        p_ltr = (1.0 - 1.0 / lt.ref_spacing) / fpp / settings.recovery_interval
+        bits_per_frame = p_intra * intra + p_ltr * ltr + (1 - p_intra - p_ltr) * pred
     packets_per_second = fps / settings.frames_per_packet
     return (bits_per_frame * fps + packets_per_second * 8 * 2.5) / 1000.0
 
@@ -584,9 +686,26 @@ def fit_windows(settings: EncoderSettings, sequence: Sequence, max_rounds: int =
             break
         end = packets[over[0]].send_time / fps
         inside = [p for p in packets[:over[0] + 1] if p.send_time / fps > end - 1.0 + 1e-9]
+        if settings.header.long_term is not None:
+            inside = _references_of(inside, packets) or inside
         pick = min(inside, key=lambda p: (schedule.get(p.pts, 0), -len(p.data)))
         schedule[pick.pts] = schedule.get(pick.pts, 0) + 1
     return schedule
+
+
+def _references_of(inside: list, packets: list) -> list:
+    """The intra packets whose intervals the packets ``inside`` lie in. In a long-term
+    stream a regular packet keeps its reference's q, so coarsening an intra packet
+    coarsens its interval at no cost, while coarsening a long-term packet alone would
+    cost it its regular flag (more bits, not fewer)."""
+    refs, current = [], None
+    wanted = {id(p) for p in inside}
+    for p in packets:
+        if p.intra and not p.repeat:
+            current = p
+        if id(p) in wanted and current is not None and all(current is not r for r in refs):
+            refs.append(current)
+    return refs
 
 
 def _fitted_rate(settings: EncoderSettings, sequence: Sequence,

@@ -61,7 +61,7 @@ seg = json.loads((v / "expected-segments.json").read_text())
 key = SimpleNamespace(model_id=info["model_id"], combined_variances=np.array(info["combined_variances"]),
                       segment_variances=[np.array(s) for s in seg["segment_variances"]])
 out = []
-for name in ("stream.fcs", seg["stream_file"]):
+for name in ("stream.fcs", seg["stream_file"], "v2-stream.fcs", "v2-stream-segments.fcs"):
     header, packets = split_stream((v / name).read_bytes())
     decoder = Decoder(header, key)
     for data in packets:
@@ -98,6 +98,9 @@ def test_vectors_decode_the_same_whatever_blas_does():
     plain = [f for p in expected["packets"] for f in p["frames"]]
     assert len(first) > len(plain)                     # the segment stream's frames follow
     assert [[f["pts"], f["pose"], f["c"]] for f in plain] == [r[:3] for r in first[:len(plain)]]
+    v2 = [f for name in V2_EXPECTED for p in json.loads((VECTORS / name).read_text())["packets"]
+          for f in p["frames"]]
+    assert [[f["pts"], f["pose"], f["c"]] for f in v2] == [r[:3] for r in first[len(first) - len(v2):]]
 
 
 def test_vector_header_fields():
@@ -131,6 +134,82 @@ def test_invalid_vectors_are_rejected_naming_the_field(case):
         else:
             header = bytes.fromhex(case.get("header_hex", "")) or (VECTORS / "header.bin").read_bytes()
             decoder = Decoder(header, vector_model())
+            for k in case["decode_first"]:
+                decoder.decode(packets[k])
+            decoder.decode(data)
+
+
+# ---------------------------------------------------------------- version 2's vectors
+
+V2_EXPECTED = ("v2-expected.json", "v2-expected-segments.json")
+
+
+def v2_key():
+    seg = json.loads((VECTORS / "expected-segments.json").read_text())
+    return SimpleNamespace(model_id=vector_model().model_id,
+                           combined_variances=vector_model().combined_variances,
+                           segment_variances=[np.array(v) for v in seg["segment_variances"]])
+
+
+def as_dicts(frames) -> list[dict]:
+    out = []
+    for f in frames:
+        d = {"pts": f.pts, "pose": f.pose.tolist(), "c": f.c.tolist()}
+        if f.segments:
+            d["segments"] = [None if w is None else w.tolist() for w in f.segments]
+        out.append(d)
+    return out
+
+
+@pytest.mark.parametrize("name", V2_EXPECTED)
+def test_version_2_vectors_decode_to_the_expected_parameters_exactly(name):
+    expected = json.loads((VECTORS / name).read_text())
+    header, packets = split_stream((VECTORS / expected["stream_file"]).read_bytes())
+    assert header.version == 2 and header.long_term.ref_spacing == 4
+    decoder = Decoder(header, v2_key())
+    kinds = set()
+    for want, data in zip(expected["packets"], packets, strict=True):
+        assert data.hex() == want["hex"]
+        assert as_dicts(decoder.decode(data)) == want["frames"]           # bit for bit
+        kinds.add(want["kind"])
+    assert kinds == {"intra", "predicted", "long-term", "repeat"}
+
+
+@pytest.mark.parametrize("name", V2_EXPECTED)
+def test_version_2_vectors_under_loss_give_the_lossless_frames_or_the_named_refusal(name):
+    expected = json.loads((VECTORS / name).read_text())
+    header, packets = split_stream((VECTORS / expected["stream_file"]).read_bytes())
+    for scenario in expected["scenarios"]:
+        strict, concealing = Decoder(header, v2_key()), Decoder(header, v2_key(), conceal=True)
+        for k, data in enumerate(packets):
+            if k in scenario["lost"]:
+                continue
+            want = scenario["outcome"][str(k)]
+            if want == "frames":
+                assert as_dicts(strict.decode(data)) == expected["packets"][k]["frames"]
+            else:
+                with pytest.raises(BitstreamError, match=want):
+                    strict.decode(data)
+            try:                                     # informative: the reference concealment
+                got = as_dicts(concealing.decode(data))
+            except BitstreamError:
+                got = None
+            if str(k) in scenario["concealed (informative)"]:
+                assert concealing.last_concealed and got == scenario["concealed (informative)"][str(k)]
+            elif want == "frames":
+                assert got == expected["packets"][k]["frames"]
+
+
+@pytest.mark.parametrize("case", json.loads((VECTORS / "v2-invalid.json").read_text()),
+                         ids=lambda c: c["name"])
+def test_version_2_invalid_vectors_are_rejected_naming_the_field(case):
+    header, packets = split_stream((VECTORS / "v2-stream.fcs").read_bytes())
+    data = bytes.fromhex(case["hex"])
+    with pytest.raises(BitstreamError, match=case["error_names"]):
+        if case["what"] == "header":
+            Decoder(StreamHeader.from_bytes(data), v2_key())
+        else:
+            decoder = Decoder(header, v2_key())
             for k in case["decode_first"]:
                 decoder.decode(packets[k])
             decoder.decode(data)

@@ -14,7 +14,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from facecast.codec.bitstream import (MAX_SEGMENTS, Decoder, SegmentCoding, StreamHeader, split_stream, stream_bytes)
+from facecast.codec.bitstream import (MAX_SEGMENTS, Decoder, LongTermCoding, SegmentCoding, StreamHeader,
+                                      split_stream, stream_bytes)
 from facecast.params import FrameParams
 from facecast.codec.encoder import EncoderSettings, encode_all
 from facecast.codec.quantise import STEP_TABLE
@@ -162,3 +163,57 @@ def test_fuzz_mutated_segment_streams(data):
         except BitstreamError:
             return
         decode_all(decoder, packets)
+
+
+@given(segment_layouts, st.integers(0, 10_000), st.integers(1, 4), st.integers(2, 6),
+       st.floats(0.0, 1.0), st.sets(st.integers(1, 40), max_size=12))
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_long_term_segments_round_trip_and_survive_loss(layout, seed, per_packet, spacing, p_open, lost):
+    """Version 2 with segments: a segment open in the reference and in a long-term frame is
+    predicted from the reference (else intra); every packet that arrives and whose reference
+    did decodes exactly as without the loss, flags included."""
+    rng = np.random.default_rng(seed)
+    n, t = 40, 3
+    segments = tuple(SegmentCoding(step, tuple(int(r) for r in rng.integers(0, 4, size)))
+                     for size, step in layout)
+    header = StreamHeader("ef" * 16, Fraction(25), 150, (120, 120, 100, 100), (0, 0, 0, 0),
+                          (16, 16, 16, 16), (8, 8, 8, 8), 4, (3, 2, 1), segments,
+                          LongTermCoding(spacing, (12, 11, 10, 9), (3, 1, 0),
+                                         tuple(tuple(int(r) for r in rng.integers(0, 4, s.n))
+                                               for s in segments)))
+    seg_var = tuple(np.geomspace(100.0, 1.0, s.n + 1) for s in segments)
+    settings_ = EncoderSettings(header=header, variances=np.geomspace(4e5, 5e3, t), segment_variances=seg_var,
+                                frames_per_packet=per_packet, intra_interval=spacing * per_packet)
+    pose = np.array([350.0, 8.0, 160.0, 185.0]) + np.cumsum(rng.normal(0, 1, (n, 4)), axis=0)
+    c = np.cumsum(rng.normal(0, 60, (n, t)), axis=0)
+    frames = [FrameParams(i, pose[i], c[i], tuple(np.cumsum(rng.normal(0, 3, len(v)))
+                                                  if rng.random() < p_open else None for v in seg_var))
+              for i in range(n)]
+    encoder, packets = encode_all(settings_, frames)
+    key = SimpleNamespace(model_id=header.model_id, combined_variances=settings_.variances,
+                          segment_variances=seg_var)
+
+    def flat(f):
+        return np.concatenate([f.pose, f.c] + [np.zeros(s.n) if w is None else w
+                                               for w, s in zip(f.segments, segments)])
+    full = Decoder(header, key)
+    decoded = {k: full.decode(p.data) for k, p in enumerate(packets)}
+    assert [f.pts for fs in decoded.values() for f in fs] == list(range(n))
+    for fs in decoded.values():
+        for f in fs:
+            assert np.array_equal(flat(f), encoder.reconstructions[f.pts])     # decoder == encoder
+    lossy, reference = Decoder(header, key), None
+    for k, p in enumerate(packets):
+        if k in lost:
+            continue
+        if p.intra:
+            reference = k
+        ok = p.intra or (reference is not None and 1 <= (p.seq - packets[reference].seq) % 128 < spacing)
+        if ok:
+            got = lossy.decode(p.data)
+            assert [flat(f).tolist() for f in got] == [flat(f).tolist() for f in decoded[k]]
+            assert [[w is None for w in f.segments] for f in got] == \
+                [[w is None for w in f.segments] for f in decoded[k]]
+        else:
+            with pytest.raises(BitstreamError, match="reference"):
+                lossy.decode(p.data)

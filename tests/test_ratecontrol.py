@@ -128,3 +128,33 @@ def test_two_pass_fits_every_second_and_the_average(model, sequences):
 def test_rate_of_a_fractional_frame_rate(model, sequences):
     s = plan_stream(model, 2.0, Fraction(30000, 1001), sample=sequences[:1])
     assert s.header.rate == Fraction(30000, 1001) and s.intra_interval == 15
+
+
+def test_long_term_streams_meet_the_rate_and_every_second_fits(model, sequences):
+    """Version 2 (packets of one frame predict from the last intra packet), with and without
+    repeated intra packets: two-pass lands on target and no sliding second is over budget."""
+    seq = Sequence(np.concatenate([s.pose for s in sequences]), np.concatenate([s.c for s in sequences]))
+    for kbps, repeat in ((0.8, 0), (2.0, 0), (2.0, 3)):
+        s, schedule = plan_two_pass(model, kbps, seq, frames_per_packet=1, repeat_intra=repeat)
+        lt = s.header.long_term
+        assert s.header.version == 2 and lt.ref_spacing == s.intra_interval == 13
+        assert len(lt.rho_codes) == s.header.n_c and len(lt.pose_classes) == 4
+        encoder, packets = encode_all(s, seq.frames(), schedule)
+        assert encoder.stats["dropped_frames"] == 0 and encoder.stats["long_term"] > 0
+        assert sum(p.repeat for p in packets) == encoder.stats.get("repeats", 0)
+        assert (encoder.stats.get("repeats", 0) > 0) == (repeat > 0)
+        total = encoder.header_bytes + sum(stream_file_bytes(len(p.data)) for p in packets)
+        assert 8 * total * 25 / len(seq.pose) / 1000 <= kbps
+        assert seconds_over_budget(encoder.header_bytes, packets, 25, s.budget_bytes,
+                                   encoder.header_time) <= s.budget_bytes
+
+
+def test_a_plan_writes_version_1_unless_long_term_prediction_has_packets_to_predict(model, sequences):
+    files = plan_stream(model, 2.0, 25, sample=sequences[:1])          # one packet an intra period
+    assert files.header.version == 1 and files.frames_per_packet == files.intra_interval
+    assert plan_stream(model, 2.0, 25, sample=sequences[:1], frames_per_packet=1,
+                       long_term=False).header.version == 1
+    live = plan_stream(model, 2.0, 25, sample=sequences[:1], frames_per_packet=1)
+    assert live.header.version == 2 and live.header.long_term.ref_spacing == 13
+    blind = plan_stream(model, 2.0, 25, frames_per_packet=4)            # no sample: the defaults
+    assert blind.header.long_term.ref_spacing == 4 and blind.budget_bytes == 250

@@ -175,7 +175,7 @@ def _invalid_inputs(header: bytes, packets, settings, tables, key) -> list[tuple
     first_p = next(k for k, p in enumerate(packets) if not p.intra)
     invalid = [
         ("header", "bad magic", b"FCSX" + header[4:], [], "magic"),
-        ("header", "version 2", header[:4] + b"\x02" + header[5:], [], "version"),
+        ("header", "version 3", header[:4] + b"\x03" + header[5:], [], "version"),
         ("header", "truncated", header[:30], [], "header: truncated"),
         ("header", "CRC mismatch (a step code changed)",
          header[:27] + bytes([header[27] ^ 1]) + header[28:], [], "crc"),
