@@ -67,7 +67,8 @@ def _subscribers(ctx: zmq.Context, n: int, address: str) -> list[zmq.Socket]:
         s = ctx.socket(zmq.SUB)
         s.setsockopt(zmq.LINGER, 0)
         s.setsockopt(zmq.RCVHWM, 100000)
-        s.setsockopt(zmq.SUBSCRIBE, wire.TOPIC)
+        for topic in wire.TOPICS:          # every wire version the receivers read
+            s.setsockopt(zmq.SUBSCRIBE, topic)
         s.connect(address)
         socks.append(s)
     return socks
@@ -121,10 +122,13 @@ def _drain(sock: zmq.Socket, i: int, expected: list[bytes], received: _Received)
             continue
         if msg.envelope.kind != wire.PACKET:
             continue
-        n = msg.envelope.counter
-        received.counters[i].append(n)
-        if msg.packet != expected[n % len(expected)]:
-            received.bad_bytes[i] += 1
+        # A version-2 message carries several packets, numbered from its counter (mod
+        # 2**16: a run of this benchmark sends far fewer). The delay is the message's.
+        for k, packet in enumerate(msg.packets):
+            n = msg.envelope.counter + k
+            received.counters[i].append(n)
+            if packet != expected[n % len(expected)]:
+                received.bad_bytes[i] += 1
         received.delays_ms.append(time.time_ns() / 1e6 - msg.envelope.send_us / 1e3)
 
 

@@ -230,7 +230,10 @@ def lag(ctx, model: Path, video: Path, env: dict, seconds: float, load: str | No
                 msg = wire.parse_message(frames)
                 if msg.envelope.kind == wire.PACKET:
                     end = end or now + seconds
-                    arrivals.append((now, msg.envelope.counter, fps))
+                    # version 2: several packets a message, counted from its counter (a
+                    # run is far below 2**16 packets, so no unwrapping is needed)
+                    for i in range(len(msg.packets)):
+                        arrivals.append((now, msg.envelope.counter + i, fps))
                 elif msg.envelope.kind == wire.END:
                     break
         finally:

@@ -1,5 +1,6 @@
 """Fuzz the broadcast on loopback: hostile messages into a live player and into a relay in
-front of a second player, then a valid stream through both (issue 17).
+front of a second player, then a valid stream through both (issue 17), in both wire
+versions (spec/wire.md: receivers read 1 and 2; version 2 aggregates packets).
 
 One process: a PUB socket on 127.0.0.1 (the hostile publisher), a model service (a
 ROUTER answering for the real model and for a "junk" one whose hash is right but which is
@@ -23,7 +24,14 @@ messages, and mutations of them, drawn from a seed:
 * ``pts_jump``: a valid packet whose pts offset jumps (2**34, 2**40-1, back to 0);
 * ``session``: valid messages in a new or an old session; ``end``: END messages;
 * ``models``: HEADERs naming the junk model or an unknown one;
-* ``random``: random frames (some starting with the subscription prefix).
+* ``random``: random frames (some starting with a subscription prefix).
+
+Half the streams are version 2 (one frame a message, 1 to 4 packets in it, a HEADER with
+a counter before a message with an intra packet, sometimes without its info map). For
+them the same kinds mutate version 2's fields instead: the kind byte (kind, flags,
+count), the 16-bit counter and send time, the LEB128 pts offset and lengths (overlong,
+unterminated, zero, past the end), the info flag, the stream-header length; and
+``v2_replay`` re-sends a message from the past.
 
 Every 5,000 messages player A's canvas is dropped (by its sink, in its own thread), so that
 it is cropped again around the next face, whatever its pose. Messages are sent in batches,
@@ -66,9 +74,9 @@ import zmq
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import OUT
-
 from facecast.codec.bitstream import SegmentCoding, StreamHeader
 from facecast.net import wire
+from facecast.net.batch import RECEIVER_INFO_KEYS
 from facecast.net.loopback import ModelService, encode, moving_params
 from facecast.net.models import ModelCache
 from facecast.net.relay import Relay
@@ -137,18 +145,20 @@ def junk_model() -> tuple[str, bytes]:
 class Stream:
     """A valid stream as a publisher sends it: session, counters, pts offsets, send times."""
 
-    def __init__(self, header, packets, session: int, model_port: int):
+    def __init__(self, header, packets, session: int, model_port: int, version: int = 1):
         self.header, self.header_bytes = header, header.to_bytes()
         self.packets = [bytes(p) for p in packets]
         self.intra = [p.intra for p in packets]
         self.periods = packets[-1].pts + packets[-1].n_frames
         self.session, self.model_port = session, model_port
+        self.version = version
         self.k = 0
         self.counter = 0
+        self.sent_v2: list[list[bytes]] = []      # the last version-2 messages (for replays)
 
     def env(self, kind, **fields) -> wire.Envelope:
-        base = dict(kind=kind, session=self.session, counter=self.counter,
-                    send_us=time.time_ns() // 1000, pts_offset=(self.k // len(self.packets)) * self.periods)
+        base = {"kind": kind, "session": self.session, "counter": self.counter,
+                "send_us": time.time_ns() // 1000, "pts_offset": (self.k // len(self.packets)) * self.periods}
         base.update(fields)
         return wire.Envelope(**base)
 
@@ -156,7 +166,10 @@ class Stream:
         return {"model_port": self.model_port, "kbps": 8.0, "source": "fuzz"}
 
     def next(self) -> list[list[bytes]]:
-        """The next packet, with its HEADER if it is intra."""
+        """The next packet, with its HEADER if it is intra (version 2: the next 1 to 4
+        packets in one message, never across the end of a pass)."""
+        if self.version == 2:
+            return self._next_v2()
         i = self.k % len(self.packets)
         out = []
         if self.intra[i]:
@@ -164,6 +177,24 @@ class Stream:
         out.append(wire.build_packet_message(self.env(wire.PACKET), self.packets[i]))
         self.k += 1
         self.counter = (self.counter + 1) & 0xFFFFFFFF
+        return out
+
+    def offset(self) -> int:
+        return (self.k // len(self.packets)) * self.periods
+
+    def _next_v2(self) -> list[list[bytes]]:
+        i = self.k % len(self.packets)
+        n = min(1 + self.k % 4, len(self.packets) - i)
+        data, intra = self.packets[i:i + n], any(self.intra[i:i + n])
+        out = []
+        if intra:
+            info = self.info() if self.k % 3 else {k: v for k, v in self.info().items() if k in RECEIVER_INFO_KEYS}
+            out.append(wire.header_message(self.session, self.header_bytes, info, self.counter))
+        out.append(wire.packet_message(self.counter, time.time_ns() // 1_000_000, data,
+                                       self.offset() if intra or self.k % 5 == 0 else None))
+        self.k += n
+        self.counter = (self.counter + n) & 0xFFFFFFFF
+        self.sent_v2 = (self.sent_v2 + out)[-32:]
         return out
 
 
@@ -230,7 +261,7 @@ def hostile_header(rng: random.Random, header: StreamHeader, model, junk_id: str
         elif field == "offset":
             h = dataclasses.replace(h, offset_code=rng.randrange(33))
         elif field == "model_id":
-            h = dataclasses.replace(h, model_id=rng.choice([junk_id, "%032x" % rng.getrandbits(128), "0" * 32]))
+            h = dataclasses.replace(h, model_id=rng.choice([junk_id, f"{rng.getrandbits(128):032x}", "0" * 32]))
         else:
             h = dataclasses.replace(h, rho_codes=tuple(rng.randrange(4) for _ in h.rho_codes))
         return h.to_bytes()
@@ -240,8 +271,8 @@ def hostile_header(rng: random.Random, header: StreamHeader, model, junk_id: str
 
 _KINDS = ["valid", "envelope_bits", "envelope_fields", "lengths", "info", "header_fields",
           "header_bytes", "packet_bytes", "packet_foreign", "pts_jump", "session", "end",
-          "models", "random"]
-_WEIGHTS = [30, 6, 8, 6, 5, 10, 6, 10, 4, 3, 4, 0.3, 2, 5]
+          "models", "random", "v2_replay"]
+_WEIGHTS = [30, 6, 8, 6, 5, 10, 6, 10, 4, 3, 4, 0.3, 2, 5, 2]
 
 
 def _hostile_envelope_field(rng: random.Random, envelope: bytes) -> bytes:
@@ -375,10 +406,133 @@ def _session_messages(rng: random.Random, streams: list[Stream]) -> list[list[by
     return out
 
 
+# ---------------------------------------------------------------- version 2's mutations
+
+
+def _uleb(value: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte, value = value & 0x7F, value >> 7
+        out.append(byte | (0x80 if value else 0))
+        if not value:
+            return bytes(out)
+
+
+def _hostile_v2_field(rng: random.Random, frame: bytes) -> bytes:
+    """One field of a version-2 message set to an extreme or random value: the magic, the
+    kind byte (kind, flags, count), counter, send time, session, a LEB128 number."""
+    e = bytearray(frame)
+    which = rng.randrange(7)
+    if which == 0:
+        e[0] = rng.choice([0xF3, 0x46, 0x00, 0xFF])
+    elif which == 1 and len(e) > 1:
+        e[1] = rng.randrange(256)
+    elif which == 2 and len(e) > 1:
+        e[1] = (e[1] & 0xF0) | rng.randrange(16)           # a count that the lengths do not match
+    elif which == 3 and len(e) >= 4:
+        e[2:4] = struct.pack("<H", rng.choice([0, 65535, 32768, rng.getrandbits(16)]))
+    elif which == 4 and len(e) >= 6:
+        e[2:6] = struct.pack("<I", rng.getrandbits(32))      # send time, or a HEADER's session
+    elif len(e) > 6:                                        # a LEB128 number after the fixed part
+        at = rng.randrange(6, min(len(e), 12))
+        junk = rng.choice([b"\x80" * rng.choice([3, 6, 7, 20]), b"\x00", b"\xff\xff\x7f", b"\xff\xff\x03",
+                           _uleb(rng.choice([0, 1 << 40, (1 << 40) - 1, 65535, 65536, 2 ** 63]))])
+        e[at:at + rng.randrange(0, 3)] = junk
+    else:
+        e += rng.randbytes(rng.randrange(1, 8))
+    return bytes(e)
+
+
+def _v2_packet_messages(rng: random.Random, s: Stream, foreign: list[Stream] | None = None) -> list[list[bytes]]:
+    """The next message of a version-2 stream with hostile packets in valid framing."""
+    msgs = s.next()
+    last = wire.parse_message(msgs[-1], now_ms=0)
+    packets = list(last.packets)
+    i = rng.randrange(len(packets))
+    if foreign:
+        packets[i] = rng.choice(rng.choice(foreign).packets)
+    else:
+        data = packets[i]
+        op = rng.randrange(4)
+        if op == 0:
+            data = flip(rng, data)
+        elif op == 1:
+            data = data[:rng.randrange(1, len(data) + 1)]
+        elif op == 2:
+            data = data + rng.randbytes(rng.randrange(1, 200))
+        else:
+            data = rng.choice(s.packets)[:rng.randrange(1, 8)] + data[rng.randrange(len(data)):]
+        packets[i] = data or b"\x00"
+    msgs[-1] = wire.packet_message(last.envelope.counter, time.time_ns() // 1_000_000, packets,
+                                   last.envelope.pts_offset)
+    return msgs
+
+
+def _v2_variant(rng: random.Random, kind: str, s: Stream, streams: list[Stream], model, junk_id: str):
+    """A fuzz step of ``kind`` for a version-2 stream."""
+    if kind in ("envelope_bits", "envelope_fields", "lengths"):
+        msgs = s.next() if rng.random() < 0.9 else [wire.end_message(s.session)]
+        out = []
+        for m in msgs:
+            m = list(m)
+            if kind == "envelope_bits":
+                head = flip(rng, m[0][:10])
+                m[0] = head + m[0][10:]
+            elif kind == "envelope_fields":
+                m[0] = _hostile_v2_field(rng, m[0])
+            else:
+                _mutate_lengths(rng, m)
+            out.append(m)
+        return out
+    if kind == "info":
+        blob = msgpack.packb(random_msgpack(rng), use_bin_type=True) if rng.random() < 0.7 \
+            else rng.randbytes(rng.randrange(0, 1100))
+        if rng.random() < 0.3:
+            blob = msgpack.packb({"model_port": rng.choice([0, 65536, -1, s.model_port]),
+                                  "max_delay_ms": rng.choice([-1, 0, 1000, 1001, 2 ** 40, 1.5, "x"])},
+                                 use_bin_type=True)
+        head = wire.header_message(s.session, s.header_bytes, {}, s.counter)[0]
+        return [[bytes([head[0], head[1] | 0x10]) + head[2:-1] + blob[:1100]]]   # the info flag, a hostile map
+    if kind == "header_fields":
+        out = [wire.header_message(s.session, hostile_header(rng, s.header, model, junk_id), s.info(), s.counter)]
+        return out + (s.next()[-1:] if rng.random() < 0.7 else [])
+    if kind == "header_bytes":
+        hb = flip(rng, s.header_bytes, rng.randrange(1, 4))
+        return [wire.header_message(s.session, fix_crc(hb) if rng.random() < 0.7 else hb, s.info(), s.counter)]
+    if kind == "packet_bytes":
+        return _v2_packet_messages(rng, s)
+    if kind == "packet_foreign":
+        return _v2_packet_messages(rng, s, foreign=streams)
+    if kind == "pts_jump":
+        jump = rng.choice([1 << 34, (1 << 40) - 1, 0, 251, -251, 1 << 20])
+        offset = min(max(s.offset() + jump, 0), (1 << 40) - 1)
+        msg = wire.packet_message(s.counter, time.time_ns() // 1_000_000, [s.packets[s.k % len(s.packets)]], offset)
+        s.counter = (s.counter + 1) & 0xFFFFFFFF
+        return [msg]
+    if kind == "end":
+        end = [wire.end_message(s.session)]
+        s.session = rng.getrandbits(32)
+        return end
+    if kind == "models":
+        model_id = rng.choice([junk_id, f"{rng.getrandbits(128):032x}"])
+        hb = dataclasses.replace(s.header, model_id=model_id).to_bytes()
+        return [wire.header_message(s.session, hb, s.info() if rng.random() < 0.5 else None)]
+    # v2_replay: a message of this stream's past, sent again
+    return [list(rng.choice(s.sent_v2))] if s.sent_v2 else s.next()
+
+
+_V2_KINDS = {"envelope_bits", "envelope_fields", "lengths", "info", "header_fields", "header_bytes",
+             "packet_bytes", "packet_foreign", "pts_jump", "end", "models", "v2_replay"}
+
+
 def generate(rng: random.Random, streams: list[Stream], current: Stream, model, junk_id: str):
     """(kind, [messages]) of one fuzz step."""
     kind = rng.choices(_KINDS, _WEIGHTS)[0]
     s = current
+    if s.version == 2 and kind in _V2_KINDS:
+        return kind, _v2_variant(rng, kind, s, streams, model, junk_id)
+    if kind == "v2_replay":
+        kind = "valid"
     if kind == "valid":
         return kind, s.next()
     if kind in ("envelope_bits", "envelope_fields", "lengths"):
@@ -403,11 +557,11 @@ def generate(rng: random.Random, streams: list[Stream], current: Stream, model, 
         s.session = rng.getrandbits(32)
         return kind, end
     if kind == "models":
-        model_id = rng.choice([junk_id, "%032x" % rng.getrandbits(128)])
+        model_id = rng.choice([junk_id, f"{rng.getrandbits(128):032x}"])
         hb = dataclasses.replace(s.header, model_id=model_id).to_bytes()
         return kind, [wire.build_header_message(s.env(wire.HEADER), hb, s.info())]
     n = rng.randrange(1, 4)                         # random frames
-    frames = [(b"FCNW" if rng.random() < 0.6 else b"") + rng.randbytes(rng.choice([0, 4, 28, 60, 300]))
+    frames = [rng.choice([b"FCNW", b"FCNW", b"\xf2", b"\xf2", b""]) + rng.randbytes(rng.choice([0, 4, 28, 60, 300]))
               for _ in range(n)]
     return "random", [frames]
 
@@ -490,7 +644,8 @@ def run(work: Path, args, thread_errors) -> int:
     service = ModelService({model.model_id: model_path.read_bytes(), junk_id: junk})
     pub, endpoint = _publisher()
     rng = random.Random(args.seed)
-    streams = [Stream(h, p, rng.getrandbits(32), service.port) for h, p in make_streams(model, args.segments)]
+    streams = [Stream(h, p, rng.getrandbits(32), service.port, version)
+               for version in (1, 2) for h, p in make_streams(model, args.segments)]
     sink, player_a, relay, player_b, runners = _start_targets(work, model, model_path, service, endpoint)
 
     _warm_up(pub, streams[0], player_a, player_b)
@@ -503,10 +658,13 @@ def run(work: Path, args, thread_errors) -> int:
         args, rng, pub, streams, model, junk_id, sink, player_a, relay, runners, base_a, base_relay)
     fuzz_seconds = time.monotonic() - fuzz_start
 
-    # After: a fresh session of the valid stream must decode in both players.
-    good = Stream(streams[0].header, [p for p in make_streams(model, args.segments)[0][1]],
-                  rng.getrandbits(32), service.port)
-    valid_after = _valid_after(pub, good, sink, player_a, relay, player_b)
+    # After: a fresh session of the valid stream must decode in both players, in each version.
+    valid_after = {}
+    for version in (2, 1):
+        good = Stream(streams[0].header, [p for p in make_streams(model, args.segments)[0][1]],
+                      rng.getrandbits(32), service.port, version)
+        for name, ok in _valid_after(pub, good, sink, player_a, relay, player_b).items():
+            valid_after[f"{name}_v{version}"] = ok
     alive = {r.name: r.thread.is_alive() for r in runners}
     gc.collect()
     rss_after = rss_kb()
@@ -546,7 +704,8 @@ def run(work: Path, args, thread_errors) -> int:
 
 
 _PLAYER_KEYS = ["messages", "malformed", "headers", "unfit_headers", "model_errors", "model_pending",
-                "packets", "stale_packets", "waiting_packets", "undecodable_packets", "decoded_frames",
+                "packets", "stale_packets", "waiting_packets", "orphan_packets", "undecodable_packets",
+                "decoded_frames", "wire_bytes",
                 "lost_packets", "sessions", "internal_errors", "reanchored_gaps", "clamped_canvas",
                 "absurd_poses", "bad_models", "bad_model_headers", "model_fetch_errors", "skipped_frames",
                 "frames"]
@@ -568,7 +727,7 @@ def _start_targets(work: Path, model, model_path: Path, service: ModelService, e
     cache_a = work / "cache-a"
     ModelCache(cache_a).store(model.model_id, model_path.read_bytes())
     sink = Sink()
-    quiet = lambda text: None                                   # noqa: E731
+    quiet = lambda text: None
     player_a = Player(endpoint, cache_dir=cache_a, model_endpoint=service.endpoint, sinks=[sink],
                       render=True, log=quiet)
     sink.player = player_a
@@ -622,7 +781,7 @@ def _fuzz(args, rng, pub, streams, model, junk_id, sink, player_a, relay, runner
     topic_sent = 0
     current = streams[0]
     while sent < args.messages:
-        if rng.random() < 0.002:
+        if rng.random() < 0.2:                  # another stream (of either version) every ~1,000 messages
             current = rng.choice(streams)
         if sent // 5000 != (sent + BATCH) // 5000:
             sink.recrop.set()
@@ -634,7 +793,7 @@ def _fuzz(args, rng, pub, streams, model, junk_id, sink, player_a, relay, runner
                 pub.send_multipart(m)
                 sent += 1
                 kinds[kind] += 1
-                if m[0][:4] == wire.TOPIC:
+                if any(m[0].startswith(topic) for topic in wire.TOPICS):
                     topic_sent += 1
             if sent >= args.messages:
                 break

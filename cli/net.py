@@ -154,7 +154,7 @@ def cmd_serve(args) -> int:
     with signals as stop, blas_threads(1):
         source = _serve_source(args, model, stop)
         try:
-            pub = Publisher(args.model, args.bind, curve, args.model_bind)
+            pub = Publisher(args.model, args.bind, curve, args.model_bind, max_delay_ms=args.wire_delay)
             try:
                 start = {"bound": pub.endpoint, "model_service": pub.model_endpoint,
                          "model_id": pub.model_id, "session": pub.session, "source": source.name,
@@ -310,6 +310,17 @@ def cmd_keygen(args) -> int:
     return 0
 
 
+def _wire_delay(text: str) -> int:
+    from facecast.net.wire import MAX_DELAY_MS
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected whole milliseconds, got {text!r}") from None
+    if not 0 <= value <= MAX_DELAY_MS:
+        raise argparse.ArgumentTypeError(f"expected 0..{MAX_DELAY_MS} milliseconds, got {text!r}")
+    return value
+
+
 def _size(text: str):
     from facecast.cli.args import frame_size as size
     return size(text)
@@ -334,6 +345,10 @@ def add_commands(subparsers) -> None:
     p.add_argument("--max-delay", type=duration_seconds, default=0.1,
                    help="tracked video: a frame's fit ends at most this many seconds after its "
                         "capture, cut short or skipped if need be (counted; default 0.1)")
+    p.add_argument("--wire-delay", type=_wire_delay, default=120, metavar="MS",
+                   help="milliseconds a packet may wait to share a message with the next ones (wire "
+                        "version 2, spec/wire.md \"Aggregation\"; 0: a message a packet; at most 1000; "
+                        "default 120); receivers' latency grows by as much")
     p.add_argument("--intra", type=interval_seconds, default=0.5,
                    help="seconds between intra packets when encoding here (default 0.5; on lossy "
                         "links 0.04, every frame intra, with about twice the --kbps: "

@@ -4,6 +4,7 @@
 module           what
 ===============  ==============================================================
 ``wire``         the messages: envelope, HEADER / PACKET / END, model request and reply
+``batch``        ``Batcher``: packets aggregated into version-2 messages, HEADERs when due
 ``publisher``    ``Publisher``: sends a source in real time, serves its model file
 ``relay``        ``Relay``: one SUB to one PUB, answers model requests from its cache
 ``receiver``     ``Receiver``: messages in, decoded frames out, bad input counted
@@ -18,6 +19,7 @@ The player (jitter buffer, rendering, live view) is ``facecast.player``.
 from facecast.lazy import lazy_exports
 
 __all__, __getattr__ = lazy_exports(__name__, {
+    ".batch": ["Batcher"],
     ".models": ["ModelCache", "ModelFetchError", "fetch_model"],
     ".publisher": ["Publisher", "Source"],
     ".receiver": ["ForeignModelError", "LossModel", "Received", "Receiver"],

@@ -8,10 +8,13 @@ with pts, frame count and send time: a stream file (``stream_source``), a
 parameter file or corpus clip encoded here (``encoded_source``), a live encoder
 over frames as they arrive (``live_source``), or video tracked live
 (``tracked_video_source``: a file at its own rate, a capture device or a URL, from
-net/sources.py). Packets leave at their send time (``Packet.send_time`` frame periods
-after the first, divided by ``speed``), a tracked source's as soon as they are encoded
-(the source keeps the time); a HEADER message goes out before every intra packet,
-so a receiver joining at any moment starts within one intra interval (spec/wire.md).
+net/sources.py). Packets are ready at their send time (``Packet.send_time`` frame
+periods after the first, divided by ``speed``), a tracked source's as soon as they are
+encoded (the source keeps the time), and go out in wire version 2 through a ``Batcher``
+(net/batch.py): held back at most ``max_delay_ms`` (of stream time) to share a message,
+a HEADER broadcast at the first intra packet and every ``HEADER_INTERVAL_S``, and the
+current HEADER as the XPUB socket's welcome message, so a receiver joining at any moment
+starts within one intra interval (spec/wire.md).
 
 A tracked source keeps up with its video or says it did not: each frame has until
 ``max_delay_s`` after its capture (the frame budget, default ``MAX_DELAY_S``); its fit
@@ -36,7 +39,7 @@ import zmq
 
 from facecast.codec.bitstream import Decoder, Packet, StreamHeader, read_stream
 from facecast.errors import BitstreamError, ModelError
-from facecast.net import wire
+from facecast.net.batch import Batcher
 from facecast.corpus.reader import VIDEO_SUFFIXES   # re-exported: what serve takes for a video
 from facecast.net.models import MODEL_SNDHWM, answer_request
 from facecast.net.sockets import MAX_REQUEST_FRAME, Curve, NetError, bind, configure, endpoint_host
@@ -243,15 +246,19 @@ def tracked_video_source(model, model_path, path, kbps: float, intra_seconds: fl
 
 
 class Publisher:
-    """A PUB socket for the broadcast and a ROUTER socket serving the model file."""
+    """An XPUB socket for the broadcast and a ROUTER socket serving the model file.
+
+    ``max_delay_ms``: how long a packet may wait to share a message (spec/wire.md,
+    "Aggregation"; 0, the default here, one message a packet; ``facecast serve`` 120)."""
 
     def __init__(self, model_path, bind_endpoint: str, curve: Curve | None = None,
                  model_bind: str | None = None, ctx: zmq.Context | None = None,
-                 session: int | None = None):
+                 session: int | None = None, max_delay_ms: int = 0):
         self.model_bytes = Path(model_path).read_bytes()
         self.model_id = self.model_bytes[-32:-16].hex()
         self.ctx = ctx or zmq.Context.instance()
-        self.pub = configure(self.ctx.socket(zmq.PUB), curve, server=True)
+        # XPUB for its welcome message; what subscribers send it is at most a request's size.
+        self.pub = configure(self.ctx.socket(zmq.XPUB), curve, server=True, max_frame=MAX_REQUEST_FRAME)
         self.pub.setsockopt(zmq.SNDHWM, 10000)
         self.endpoint = bind(self.pub, bind_endpoint)
         self.models = configure(self.ctx.socket(zmq.ROUTER), curve, server=True,
@@ -266,8 +273,10 @@ class Publisher:
         self.model_port = int(self.model_endpoint.rsplit(":", 1)[1]) if self.model_endpoint and \
             self.model_endpoint.startswith("tcp://") else 0
         self.session = secrets.randbits(32) if session is None else session
-        self.stats = {"packets": 0, "headers": 0, "bytes": 0, "model_requests": 0, "late_s_max": 0.0}
-        self._counter = 0
+        self.batcher = Batcher(self.session, max_delay_ms)
+        self._welcome: bytes | None = None
+        self.stats = {"packets": 0, "headers": 0, "bytes": 0, "model_requests": 0, "late_s_max": 0.0,
+                      "messages": 0, "wire_bytes": 0}
         self.stop_event = None          # a threading.Event: waits end within 100 ms of it
 
     def _lookup(self, model_id: str):
@@ -303,24 +312,47 @@ class Publisher:
             if self.stop_event is not None and self.stop_event.is_set():
                 return
 
-    def _envelope(self, kind: int, pts_offset: int) -> wire.Envelope:
-        return wire.Envelope(kind, self.session, self._counter, time.time_ns() // 1000, pts_offset)
+    def _send(self, messages: list[list[bytes]]) -> None:
+        """Messages from the batcher, after its welcome (the HEADER a new subscriber gets
+        first) if that changed; and the subscriptions the XPUB hands up, read and dropped."""
+        if self.batcher.welcome is not self._welcome:
+            self._welcome = self.batcher.welcome
+            self.pub.setsockopt(zmq.XPUB_WELCOME_MSG, self._welcome)
+        for message in messages:
+            self.pub.send_multipart(message)
+            self.stats["messages"] += 1
+            self.stats["wire_bytes"] += sum(len(f) for f in message)
+        for _ in range(1000):                   # MAX_SUBSCRIPTIONS_PER_PASS (spec/wire.md)
+            try:
+                self.pub.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                break
 
-    def send_header(self, source: Source, pts_offset: int) -> None:
+    def send_header(self, source: Source, now: float) -> None:
+        """Before every intra packet: the batcher broadcasts a HEADER when one is due."""
         info = {"model_port": self.model_port, "model_bytes": len(self.model_bytes),
                 "source": source.name[:64]}
         if source.kbps is not None:
             info["kbps"] = float(source.kbps)
-        self.pub.send_multipart(wire.build_header_message(
-            self._envelope(wire.HEADER, pts_offset), source.header.to_bytes(), info))
-        self.stats["headers"] += 1
+        self._send(self.batcher.header(source.header.to_bytes(), info, now))
+        self.stats["headers"] = self.batcher.stats["headers"]
 
-    def send_packet(self, packet: Packet, pts_offset: int) -> None:
-        self.pub.send_multipart(wire.build_packet_message(self._envelope(wire.PACKET, pts_offset),
-                                                          bytes(packet)))
-        self._counter = (self._counter + 1) & 0xFFFFFFFF
+    def send_packet(self, packet: Packet, pts_offset: int, now: float, next_at: float | None = None) -> None:
+        self._send(self.batcher.packet(bytes(packet), packet.intra, pts_offset, now, next_at))
         self.stats["packets"] += 1
         self.stats["bytes"] += len(packet)
+
+    def _wait_until(self, due: float, clock, speed: float, stop: threading.Event) -> None:
+        """Serve models until ``due`` (on ``clock``, stream seconds), sending the pending
+        batch at its deadline on the way."""
+        while not stop.is_set():
+            now = clock()
+            if self.batcher.deadline() <= now:
+                self._send(self.batcher.flush(now))
+                continue
+            if now >= due:
+                return
+            self.serve_models((min(due, self.batcher.deadline()) - now) / speed)
 
     def run(self, source: Source, loop: bool = False, speed: float = 1.0,
             stop: threading.Event | None = None, warmup_s: float = 0.0) -> dict:
@@ -350,6 +382,10 @@ class Publisher:
 
     def _send_all(self, source: Source, loop: bool, speed: float, stop: threading.Event,
                   fps: float, start: float) -> None:
+        # The batcher's clock runs in stream seconds (``speed`` times real time), so that
+        # max_delay_ms is the same share of the stream at any speed.
+        def clock() -> float:
+            return time.monotonic() * speed
         pts_offset, first_pts = 0, None
         while not stop.is_set():
             sent_any = False
@@ -358,15 +394,20 @@ class Publisher:
                     break
                 if first_pts is None:
                     first_pts = packet.pts
+                next_at = None
                 if source.live is None:
                     due = start + (packet.send_time + pts_offset - first_pts) / fps / speed
                     # Paced by the clock; a live source slower than real time is sent as it comes.
-                    self.serve_models(due - time.monotonic())
+                    self._wait_until(due * speed, clock, speed, stop)
                     self.stats["late_s_max"] = max(self.stats["late_s_max"], time.monotonic() - due)
-                # else a tracked source, paced by its video: sent as soon as encoded
+                else:
+                    # A tracked source, paced by its video: sent as soon as encoded; its next
+                    # packet comes a packet's frames later, so a batch that cannot wait for it goes now.
+                    self._send(self.batcher.flush(clock()) if self.batcher.deadline() <= clock() else [])
+                    next_at = clock() + packet.n_frames / fps
                 if packet.intra:
-                    self.send_header(source, pts_offset)
-                self.send_packet(packet, pts_offset)
+                    self.send_header(source, clock())
+                self.send_packet(packet, pts_offset, clock(), next_at)
                 if source.live is not None:
                     source.live.sent(packet, time.monotonic())
                 sent_any = True
@@ -374,7 +415,7 @@ class Publisher:
                 break
             pts_offset += source.periods
         if not stop.is_set():
-            self.pub.send_multipart(wire.build_end_message(self._envelope(wire.END, pts_offset)))
+            self._send(self.batcher.end(clock()))
 
     def close(self) -> None:
         self.pub.close(0)

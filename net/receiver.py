@@ -1,41 +1,53 @@
 """The receiver's core: broadcast messages in, decoded frames out, every bad message counted.
 
 ``Receiver`` holds no socket (the player and the tests feed it frames), so the
-same code runs on a live SUB socket, in benchmarks and under fuzzing. Per message:
+same code runs on a live SUB socket, in benchmarks and under fuzzing. It reads wire
+versions 1 and 2 (spec/wire.md). Per message:
 
 1. size and envelope checks (facecast/net/wire.py); a malformed message is counted
-   in ``stats["malformed"]`` and dropped;
-2. a new ``session`` (a publisher restart) resets the decoder and the loss count;
+   in ``stats["malformed"]`` and dropped; every message's bytes, malformed or not, are
+   counted in ``stats["wire_bytes"]`` (what came off the socket);
+2. a new ``session`` (a publisher restart) resets the decoder and the loss count. A
+   version-2 PACKET names no session: it belongs to the current one, which a version-2
+   HEADER or END set; before any, its packets are ``orphan_packets``;
 3. a HEADER whose stream header differs from the current one is parsed, its model
    resolved through ``model_for(header, info)`` (which may fetch it, or refuse the
    stream by raising ``ForeignModelError``: the one error that is fatal; any other
    ``FacecastError`` drops the HEADER, counted in ``model_errors``, and
    ``ModelPendingError`` (the model is on its way) in ``model_pending``), and a
-   Decoder made. A header that does not fit the model (more components or segments,
-   or longer segments, than the model has: checks M1..M4 of spec/bitstream.md) or
-   that ``fits(header, model)`` refuses (the player: a frame rate it cannot show) is
-   dropped and counted in ``unfit_headers``; the decoder the receiver had, if any,
-   goes on, and the next HEADER that fits is taken;
-4. a PACKET's counter is checked against the last one (gaps are ``lost_packets``)
-   and the packet decoded; one the decoder rejects (its predecessor was lost, or
-   its bytes are bad) is counted in ``undecodable_packets``.
+   Decoder made. ``info`` is the session's: every HEADER's map merged into the ones
+   before it (a version-2 HEADER may carry only some keys, or none). A header that does
+   not fit the model (more components or segments, or longer segments, than the model
+   has: checks M1..M4 of spec/bitstream.md) or that ``fits(header, model)`` refuses (the
+   player: a frame rate it cannot show) is dropped and counted in ``unfit_headers``; the
+   decoder the receiver had, if any, goes on, and the next HEADER that fits is taken;
+4. a PACKET message's counter is checked against the one expected (gaps are
+   ``lost_packets``: a lost message of n packets counts n; version 2 counts mod 2**16)
+   and its packets decoded in order; one the decoder rejects (its predecessor was lost,
+   or its bytes are bad) is counted in ``undecodable_packets``.
+
+Each decoded frame's ``send_us`` is its message's send time; ``ready_us`` is when the
+frame itself was ready at the publisher: the send time less the frame's distance, in
+frame periods, from the newest frame of its message (the time a packet waited to be
+aggregated, or a frame waited for the rest of its packet).
 
 ``handle`` raises nothing but ``ForeignModelError`` (spec/wire.md: drop, never die).
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-
 from facecast.codec.bitstream import Decoder, StreamHeader
-from facecast.errors import BitstreamError, FacecastError
 from facecast.net import wire
+
+from facecast.errors import BitstreamError, FacecastError
 from facecast.params import FrameParams
 
-__all__ = ["Receiver", "Received", "ForeignModelError", "ModelPendingError", "LossModel"]
+__all__ = ["ForeignModelError", "LossModel", "ModelPendingError", "Received", "Receiver"]
 
 
 class ForeignModelError(FacecastError, LookupError):
@@ -52,8 +64,9 @@ class Received:
 
     session: int
     frame: FrameParams    # the decoder's frame; pts counts the stream header's time base
-    send_us: int          # publisher clock when its packet left
-    arrival: float        # receiver's clock (the caller's) when its packet arrived
+    send_us: int          # publisher clock when its message left
+    arrival: float        # receiver's clock (the caller's) when its message arrived
+    ready_us: int | None = None   # publisher clock when this frame was ready (default send_us)
 
 
 class LossModel:
@@ -84,44 +97,59 @@ class LossModel:
 
 
 class Receiver:
-    """Messages of one broadcast in, ``Received`` frames out (see the module docstring)."""
+    """Messages of one broadcast in, ``Received`` frames out (see the module docstring).
+
+    ``wall_ms`` is the receiver's wall clock (ms since the Unix epoch), against which a
+    version-2 message's 16-bit send time is unwrapped (offline simulations pass theirs).
+    """
 
     def __init__(self, model_for: Callable[[StreamHeader, dict], object],
                  loss: LossModel | None = None,
-                 fits: Callable[[StreamHeader, object], str | None] | None = None):
+                 fits: Callable[[StreamHeader, object], str | None] | None = None,
+                 wall_ms: Callable[[], int] | None = None):
         self.model_for = model_for
         self.loss = loss
         self.fits = fits              # (header, model) -> None, or why this receiver cannot play it
+        self.wall_ms = wall_ms or (lambda: time.time_ns() // 1_000_000)
         self.session: int | None = None
+        self.version: int | None = None   # the wire version of the current session
         self.header_bytes: bytes | None = None
         self.header: StreamHeader | None = None
         self.info: dict = {}
         self.model = None
         self.decoder: Decoder | None = None
         self.pts_offset = 0
-        self._last_counter: int | None = None
+        self._last_counter: int | None = None    # version 1: the last packet's counter
+        self._next_counter: int | None = None    # version 2: the next packet's, mod 2**16
+        self._session_info: dict = {}
         self.ended = False
         self.stats = {"messages": 0, "malformed": 0, "lost_packets": 0, "undecodable_packets": 0,
                       "waiting_packets": 0, "stale_packets": 0, "decoded_frames": 0, "packets": 0,
                       "headers": 0, "sessions": 0, "model_errors": 0, "model_pending": 0, "unfit_headers": 0,
-                      "internal_errors": 0, "simulated_drops": 0, "packet_bytes": 0}
+                      "internal_errors": 0, "simulated_drops": 0, "packet_bytes": 0, "wire_bytes": 0,
+                      "orphan_packets": 0}
         self.last_error: str | None = None
 
-    def _new_session(self, session: int) -> None:
-        self.session = session
+    def _new_session(self, session: int, version: int) -> None:
+        self.session, self.version = session, version
         self.header_bytes = self.header = self.decoder = None
-        self._last_counter = None
+        self._last_counter = self._next_counter = None
+        self._session_info = {}
+        self.pts_offset = 0
         self.ended = False
         self.stats["sessions"] += 1
 
-    def handle(self, frames: list[bytes], arrival: float) -> list[Received]:
+    def handle(self, frames: list[bytes], arrival: float, replay: bool = False) -> list[Received]:
         """Decoded frames from one message (often none); never raises but ForeignModelError.
 
         An exception the checks do not name (a bug, met by input nobody foresaw) drops
         the message too, counted in ``internal_errors`` with its type in ``last_error``.
+        ``replay``: a message handled before, handed back (its bytes are not counted again).
         """
         self.stats["messages"] += 1
         try:
+            if not replay:
+                self.stats["wire_bytes"] += sum(len(f) for f in frames)
             return self._handle(frames, arrival)
         except ForeignModelError:
             raise
@@ -132,7 +160,7 @@ class Receiver:
 
     def _handle(self, frames: list[bytes], arrival: float) -> list[Received]:
         try:
-            msg = wire.parse_message(frames)
+            msg = wire.parse_message(frames, self.wall_ms())
         except wire.WireError as exc:
             self.stats["malformed"] += 1
             self.last_error = str(exc)
@@ -141,19 +169,32 @@ class Receiver:
         if env.kind == wire.PACKET and self.loss is not None and self.loss.drop(env):
             self.stats["simulated_drops"] += 1
             return []
-        if env.session != self.session:
-            self._new_session(env.session)
+        if env.session is not None and (env.session != self.session or msg.version != self.version):
+            self._new_session(env.session, msg.version)
         if env.kind == wire.HEADER:
             return self._header(msg)
         if env.kind == wire.END:
             self.ended = True
             return []
-        return self._packet(msg, arrival)
+        if msg.version == 1:
+            return self._packet_v1(msg, arrival)
+        return self._packet_v2(msg, arrival)
 
     def _header(self, msg: wire.Message) -> list[Received]:
         self.stats["headers"] += 1
+        env = msg.envelope
+        if msg.version == 2 and env.counter is not None:
+            # A broadcast HEADER numbers the next packet: losses up to it are counted, and a
+            # receiver that was away for 2**15 packets or more finds its place again.
+            if self._next_counter is not None:
+                step = (env.counter - self._next_counter) % wire.COUNTER_MOD
+                if step < wire.COUNTER_MOD // 2:
+                    self.stats["lost_packets"] += step
+            self._next_counter = env.counter
+        self._session_info.update(msg.info)
+        info = dict(self._session_info)
         if msg.stream_header == self.header_bytes:
-            self.info.update(msg.info)
+            self.info = info
             return []
         try:
             header = StreamHeader.from_bytes(msg.stream_header)
@@ -162,7 +203,7 @@ class Receiver:
             self.last_error = f"HEADER: {exc}"
             return []
         try:
-            model = self.model_for(header, msg.info)
+            model = self.model_for(header, info)
         except ForeignModelError:
             raise                                   # the one fatal case: refuse the stream
         except ModelPendingError as exc:            # on its way: taken at a later HEADER
@@ -183,10 +224,10 @@ class Receiver:
             self.last_error = f"HEADER: does not fit model {header.model_id}: {exc}"
             return []
         self.decoder = decoder
-        self.header, self.header_bytes, self.info, self.model = header, msg.stream_header, dict(msg.info), model
+        self.header, self.header_bytes, self.info, self.model = header, msg.stream_header, info, model
         return []
 
-    def _packet(self, msg: wire.Message, arrival: float) -> list[Received]:
+    def _packet_v1(self, msg: wire.Message, arrival: float) -> list[Received]:
         env = msg.envelope
         self.stats["packets"] += 1
         self.stats["packet_bytes"] += len(msg.packet)
@@ -197,16 +238,47 @@ class Receiver:
                 return []
             self.stats["lost_packets"] += step - 1
         self._last_counter = env.counter
-        if self.decoder is None:
-            self.stats["waiting_packets"] += 1
-            return []
-        try:
-            frames = self.decoder.decode(msg.packet)
-        except BitstreamError as exc:
-            self.stats["undecodable_packets"] += 1
-            self.last_error = str(exc)
-            return []
         self.pts_offset = env.pts_offset
+        return self._decode(msg.packets, env.session, env.send_us, arrival)
+
+    def _packet_v2(self, msg: wire.Message, arrival: float) -> list[Received]:
+        env = msg.envelope
+        n = len(msg.packets)
+        if self.session is None or self.version != 2:
+            # No version-2 HEADER or END yet: no session to put these packets in.
+            self.stats["orphan_packets"] += n
+            return []
+        self.stats["packets"] += n
+        self.stats["packet_bytes"] += sum(len(p) for p in msg.packets)
+        if self._next_counter is not None:
+            step = (env.counter - self._next_counter) % wire.COUNTER_MOD
+            if step >= wire.COUNTER_MOD // 2:         # a duplicate or one from the past
+                self.stats["stale_packets"] += n
+                return []
+            self.stats["lost_packets"] += step
+        self._next_counter = (env.counter + n) % wire.COUNTER_MOD
+        if env.pts_offset is not None:
+            self.pts_offset = env.pts_offset
+        return self._decode(msg.packets, self.session, env.send_us, arrival)
+
+    def _decode(self, packets, session: int, send_us: int, arrival: float) -> list[Received]:
+        """The frames of a message's packets, in order; each packet a decoder rejects is
+        counted and the next one tried (an intra packet later in the message decodes)."""
+        frames = []
+        for packet in packets:
+            if self.decoder is None:
+                self.stats["waiting_packets"] += 1
+                continue
+            try:
+                frames += self.decoder.decode(packet)
+            except BitstreamError as exc:
+                self.stats["undecodable_packets"] += 1
+                self.last_error = str(exc)
+        if not frames:
+            return []
         self.stats["decoded_frames"] += len(frames)
-        return [Received(env.session, FrameParams(env.pts_offset + f.pts, f.pose, f.c, tuple(f.segments)),
-                         env.send_us, arrival) for f in frames]
+        newest = max(f.pts for f in frames)
+        period_us = 1e6 / float(self.header.rate)
+        offset = self.pts_offset
+        return [Received(session, FrameParams(offset + f.pts, f.pose, f.c, tuple(f.segments)), send_us,
+                         arrival, send_us - round((newest - f.pts) * period_us)) for f in frames]

@@ -10,8 +10,16 @@ a model id it lacks, it fetches that model from upstream (in a thread; forwardin
 never waits), checks its hash and caches it; until then it answers "unknown
 model" and receivers ask again at the next HEADER.
 
+It reads wire versions 1 and 2 and forwards each as it came. Its downstream socket is
+an XPUB whose welcome message (ZMQ_XPUB_WELCOME_MSG, sent by libzmq to every new
+subscriber first) is the current session's version-2 HEADER, with the session's whole
+info map and the relay's model port: a receiver that joins the relay gets the stream
+header at once, though the broadcast carries it only every few seconds (spec/wire.md,
+"Headers and late joiners"). The subscriptions the XPUB hands up are read and dropped,
+at most ``MAX_SUBSCRIPTIONS_PER_PASS`` a pass.
+
 It is ZeroMQ's proxy pattern written out, rather than ``zmq.proxy``, because
-those two exceptions need to look inside messages.
+those exceptions need to look inside messages.
 
 Against a hostile upstream or downstream (spec/wire.md, "Limits"): a HEADER whose
 stream header does not parse is forwarded (the spec says so) but starts no fetch;
@@ -32,22 +40,36 @@ import time
 from collections import OrderedDict
 
 import zmq
-
 from facecast.codec.bitstream import StreamHeader
-from facecast.errors import BitstreamError, FacecastError
 from facecast.net import wire
-from facecast.net.models import (CHUNK_BYTES, MODEL_SNDHWM, ModelCache, ModelFetchError, answer_request,
-                                  fetch_model)
-from facecast.net.sockets import (MAX_BROADCAST_FRAME, MAX_REQUEST_FRAME, Curve, bind, configure,
-                                  connect, endpoint_host)
+from facecast.net.models import (
+    CHUNK_BYTES,
+    MODEL_SNDHWM,
+    ModelCache,
+    ModelFetchError,
+    answer_request,
+    fetch_model,
+)
+from facecast.net.sockets import (
+    MAX_BROADCAST_FRAME,
+    MAX_REQUEST_FRAME,
+    Curve,
+    bind,
+    configure,
+    connect,
+    endpoint_host,
+)
 
-__all__ = ["Relay", "MAX_FETCHES", "MAX_MODELS_IN_MEMORY", "MAX_REQUESTS_PER_PASS", 
-           "HWM"]
+from facecast.errors import BitstreamError, FacecastError
+
+__all__ = ["HWM", "MAX_FETCHES", "MAX_MODELS_IN_MEMORY", "MAX_REQUESTS_PER_PASS",
+           "MAX_SUBSCRIPTIONS_PER_PASS", "Relay"]
 
 MAX_FETCHES = 2                 # model fetches from upstream at once
 MAX_MODELS_IN_MEMORY = 4        # model files held in memory for answering (the newest used)
 MAX_REQUESTS_PER_PASS = 100     # model requests answered before the loop checks stop again
 HWM = 1000                      # messages queued upstream (SUB) and per subscriber (PUB)
+MAX_SUBSCRIPTIONS_PER_PASS = 1000   # subscription messages read (and dropped) per pass of the loop
 LOG_INTERVAL_S = 1.0            # at most one fetch error logged a second (all are counted)
 
 
@@ -63,7 +85,9 @@ class Relay:
         self.cache = ModelCache(cache_dir)
         self.log = log or (lambda text: None)
         self.sub = self._subscribe()
-        self.pub = configure(self.ctx.socket(zmq.PUB), downstream_curve, server=True)
+        # XPUB, for its welcome message; what subscribers send it is at most a request's size.
+        self.pub = configure(self.ctx.socket(zmq.XPUB), downstream_curve, server=True,
+                             max_frame=MAX_REQUEST_FRAME)
         self.pub.setsockopt(zmq.SNDHWM, HWM)
         self.endpoint = bind(self.pub, bind_endpoint)
         self.models = configure(self.ctx.socket(zmq.ROUTER), downstream_curve, server=True,
@@ -78,7 +102,11 @@ class Relay:
         self._lock = threading.Lock()
         self.stats = {"forwarded": 0, "malformed": 0, "model_requests": 0, "models_fetched": 0,
                       "fetch_errors": 0, "fetches_deferred": 0, "unparsed_headers": 0,
-                      "internal_errors": 0, "resubscribed": 0}
+                      "internal_errors": 0, "resubscribed": 0, "subscriptions": 0, "welcomes": 0}
+        # The version-2 session whose HEADER is the welcome, and that session's info so far.
+        self._welcome_session: int | None = None
+        self._welcome_info: dict = {}
+        self._welcome: bytes = b""
         self.last_error: str | None = None
         self._last_log = -LOG_INTERVAL_S
 
@@ -86,7 +114,8 @@ class Relay:
         sub = configure(self.ctx.socket(zmq.SUB), self.upstream_curve, server=False,
                         max_frame=MAX_BROADCAST_FRAME)
         sub.setsockopt(zmq.RCVHWM, HWM)
-        sub.setsockopt(zmq.SUBSCRIBE, wire.TOPIC)
+        for topic in wire.TOPICS:                   # every wire version (before connecting: the
+            sub.setsockopt(zmq.SUBSCRIBE, topic)    # upstream's welcome is the first message)
         connect(sub, self.upstream)
         return sub
 
@@ -178,12 +207,43 @@ class Relay:
             self.stats["malformed"] += 1
             self.last_error = str(exc)
             return
-        if msg.envelope.kind == wire.HEADER:
+        env = msg.envelope
+        if env.kind == wire.HEADER and msg.version == 1:
             self._want_model(msg.stream_header, msg.info)
             info = dict(msg.info, model_port=self.model_port)
-            frames = wire.build_header_message(msg.envelope, msg.stream_header, info)
+            frames = wire.build_header_message(env, msg.stream_header, info)
+        elif env.kind == wire.HEADER:
+            # A version-2 HEADER may carry some of the info, or none: the session's counts.
+            self._set_welcome(env.session, msg.stream_header, msg.info)
+            self._want_model(msg.stream_header, dict(self._welcome_info))
+            if msg.has_info:                        # receivers ask this relay for the model
+                info = dict(msg.info, model_port=self.model_port)
+                frames = wire.header_message(env.session, msg.stream_header, info, env.counter)
+        elif env.kind == wire.END and msg.version == 2 and env.session == self._welcome_session:
+            self._set_welcome(None, b"", {})        # that stream is over: joiners wait for the next
         self.pub.send_multipart(frames)
         self.stats["forwarded"] += 1
+
+    def _set_welcome(self, session: int | None, stream_header: bytes, info: dict) -> None:
+        """The welcome: this session's HEADER with all the info it has had (none: no welcome)."""
+        if session != self._welcome_session:
+            self._welcome_session, self._welcome_info = session, {}
+        self._welcome_info.update(info)
+        welcome = b"" if session is None else wire.header_message(
+            session, stream_header, dict(self._welcome_info, model_port=self.model_port))[0]
+        if welcome != self._welcome:
+            self._welcome = welcome
+            self.pub.setsockopt(zmq.XPUB_WELCOME_MSG, welcome)
+            self.stats["welcomes"] += 1
+
+    def _drop_subscriptions(self) -> None:
+        """Read what subscribers sent the XPUB (their subscriptions), so it never piles up."""
+        for _ in range(MAX_SUBSCRIPTIONS_PER_PASS):
+            try:
+                self.pub.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            self.stats["subscriptions"] += 1
 
     def run(self, stop: threading.Event | None = None, resubscribe_s: float = 2.0) -> dict:
         """Forward until ``stop``; ``resubscribe_s`` of upstream silence reopens the SUB socket
@@ -191,6 +251,7 @@ class Relay:
         poller = zmq.Poller()
         poller.register(self.sub, zmq.POLLIN)
         poller.register(self.models, zmq.POLLIN)
+        poller.register(self.pub, zmq.POLLIN)
         last = time.monotonic()
         while stop is None or not stop.is_set():
             ready = dict(poller.poll(100))
@@ -208,6 +269,8 @@ class Relay:
                         self.forward(self.sub.recv_multipart(zmq.NOBLOCK))
                     except zmq.Again:
                         break
+            if self.pub in ready:
+                self._drop_subscriptions()
             if self.models in ready:
                 for _ in range(MAX_REQUESTS_PER_PASS):    # then forward again, and check stop
                     try:

@@ -1,15 +1,25 @@
 """The wire messages of a facecast broadcast (spec/wire.md): build and parse, checked.
 
-Every message on a broadcast socket is a ZeroMQ multipart message whose first
-frame is a fixed 32-byte **envelope**; the frames after it depend on its kind:
+Two versions share the broadcast socket; a receiver reads both, a publisher sends 2.
+
+**Version 2** (``header_message``, ``packet_message``, ``end_message``; sent through
+``net/batch.py``'s ``Batcher``) is one ZeroMQ frame per message, starting with the
+byte ``0xF2`` (the subscription prefix ``TOPIC2``), then a kind byte:
 
 =========  ====  ===========================================================
-kind       code  frames after the envelope
+kind       code  after the kind byte
 =========  ====  ===========================================================
-HEADER     1     the stream header (spec/bitstream.md), then an info map (msgpack)
-PACKET     2     one bitstream packet
-END        3     none: the stream ended (no ``--loop``)
+HEADER     1     session (u32), [counter (u16)], the stream header, [an info map]
+PACKET     2     counter (u16), send time (u16 ms), [pts offset], 1..16 bitstream packets
+END        3     session (u32)
 =========  ====  ===========================================================
+
+A PACKET message carries several packets when the publisher aggregates them
+(``--max-delay``), so a 2 kbit/s stream is not buried under per-frame envelopes.
+
+**Version 1** (``Envelope``, ``build_header_message``, ``build_packet_message``,
+``build_end_message``) puts a fixed 32-byte envelope (prefix ``TOPIC``, ``"FCNW"``) in
+front of one packet per message; receivers still accept it (spec/wire.md says why).
 
 The model service (a ROUTER socket beside the PUB socket) answers 36-byte
 **model requests** with a 32-byte **model reply** frame and one chunk frame.
@@ -17,24 +27,59 @@ The model service (a ROUTER socket beside the PUB socket) answers 36-byte
 Parsers check every size before touching content and raise ``WireError``
 (a ``FacecastError`` and ``ValueError``) naming the field; a receiver counts
 and drops such messages, never dies of them. No pickle: fixed little-endian
-structs, and msgpack for the one extensible map.
+structs, LEB128 lengths, and msgpack for the one extensible map.
 """
 
 from __future__ import annotations
 
 import struct
+import time
 from dataclasses import dataclass, field
 
 import msgpack
-
 from facecast.codec.bitstream import HEADER_MAX_BYTES, HEADER_MIN_BYTES
+
 from facecast.errors import FacecastError
 
-__all__ = ["WireError", "Envelope", "HEADER", "PACKET", "END", "KINDS", "ENVELOPE_BYTES",
-           "MAX_INFO_BYTES", "MAX_PACKET_BYTES", "TOPIC", "build_header_message",
-           "build_packet_message", "build_end_message", "parse_message", "Message",
-           "ModelRequest", "ModelReply", "MAX_CHUNK_BYTES", "MAX_MODEL_BYTES",
-           "OK", "UNKNOWN_MODEL", "BAD_REQUEST", "parse_info"]
+__all__ = [
+    "BAD_REQUEST",
+    "COUNTER_MOD",
+    "END",
+    "ENVELOPE_BYTES",
+    "HEADER",
+    "KINDS",
+    "MAX_BATCH_PAYLOAD",
+    "MAX_CHUNK_BYTES",
+    "MAX_DELAY_MS",
+    "MAX_INFO_BYTES",
+    "MAX_MESSAGE_BYTES",
+    "MAX_MODEL_BYTES",
+    "MAX_PACKETS_PER_MESSAGE",
+    "MAX_PACKET_BYTES",
+    "MAX_PTS_OFFSET",
+    "OK",
+    "PACKET",
+    "TOPIC",
+    "TOPIC2",
+    "TOPICS",
+    "UNKNOWN_MODEL",
+    "Envelope",
+    "Envelope2",
+    "Message",
+    "ModelReply",
+    "ModelRequest",
+    "WireError",
+    "build_end_message",
+    "build_header_message",
+    "build_packet_message",
+    "encode_info",
+    "end_message",
+    "header_message",
+    "packet_message",
+    "parse_info",
+    "parse_message",
+    "unwrap_ms",
+]
 
 
 class WireError(FacecastError, ValueError):
@@ -43,7 +88,7 @@ class WireError(FacecastError, ValueError):
 
 MAGIC = b"FCNW"
 VERSION = 1
-TOPIC = MAGIC                       # SUB sockets subscribe to this prefix of the envelope
+TOPIC = MAGIC                       # version 1's subscription prefix (its envelope's magic)
 HEADER, PACKET, END = 1, 2, 3
 KINDS = {HEADER: "HEADER", PACKET: "PACKET", END: "END"}
 
@@ -53,14 +98,33 @@ ENVELOPE_BYTES = _ENVELOPE.size     # 32
 STREAM_HEADER_MIN, STREAM_HEADER_MAX = HEADER_MIN_BYTES, HEADER_MAX_BYTES   # spec/bitstream.md, segments included
 MAX_PACKET_BYTES = 65535
 MAX_INFO_BYTES = 1024
-MAX_FRAMES = 3                      # the most frames any broadcast message has
+MAX_FRAMES = 3                      # the most frames any version-1 message has
+MAX_PTS_OFFSET = (1 << 40) - 1
+MAX_DELAY_MS = 1000                 # the most a publisher may hold a packet back (info max_delay_ms)
 INFO_KEYS = {"model_port": int, "model_bytes": int, "kbps": float, "intra_frames": int,
-             "source": str}
+             "source": str, "max_delay_ms": int}
+
+# ---------------------------------------------------------------- version 2: constants
+
+MAGIC2 = 0xF2                       # "facecast wire 2": byte 0 of every version-2 message
+VERSION2 = 2
+TOPIC2 = bytes([MAGIC2])            # version 2's subscription prefix
+TOPICS = (TOPIC2, TOPIC)            # a SUB socket subscribes to each: every version a receiver reads
+MAX_PACKETS_PER_MESSAGE = 16        # the kind byte's 4-bit count
+MAX_BATCH_PAYLOAD = MAX_PACKET_BYTES          # the packets of one message, together
+# kind byte, counter, send time, pts offset (6), 15 lengths of 3 bytes, the payload
+MAX_MESSAGE_BYTES = 2 + 2 + 2 + 6 + 3 * (MAX_PACKETS_PER_MESSAGE - 1) + MAX_BATCH_PAYLOAD
+COUNTER_MOD = 1 << 16               # version-2 counters are sent mod 2**16
+_FLAG_OFFSET = 0x20                 # PACKET: a pts offset follows
+_FLAG_COUNTER = 0x20                # HEADER: a counter follows the session
+_FLAG_INFO = 0x10                   # HEADER: an info map follows the stream header
+_MAX_LENGTH_BYTES = 3               # a LEB128 length (1..65535)
+_MAX_OFFSET_BYTES = 6               # a LEB128 pts offset (0..2**40-1)
 
 
 @dataclass(frozen=True)
 class Envelope:
-    """The first frame of every broadcast message."""
+    """The first frame of every version-1 broadcast message."""
 
     kind: int
     session: int          # a random u32 per publisher run: a change means a restart
@@ -74,20 +138,51 @@ class Envelope:
 
 
 @dataclass(frozen=True)
+class Envelope2:
+    """What a version-2 message says besides its payload; None where its kind carries nothing.
+
+    ``counter`` is mod 2**16 (PACKET: its first packet's; HEADER: the next packet's, if
+    sent); ``send_us`` is the 16-bit millisecond send time unwrapped against the
+    receiver's clock (spec/wire.md); ``pts_offset`` None means "as before in this session".
+    """
+
+    kind: int
+    session: int | None = None       # HEADER and END
+    counter: int | None = None
+    send_us: int | None = None       # PACKET
+    pts_offset: int | None = None    # PACKET, when the O flag is set
+    count: int = 0                   # PACKET: packets carried
+
+
+@dataclass(frozen=True)
 class Message:
-    """A parsed broadcast message: the envelope and its payload frames (bytes)."""
+    """A parsed broadcast message: its envelope and payload (bytes), of either version."""
 
-    envelope: Envelope
+    envelope: Envelope | Envelope2
     stream_header: bytes = b""    # HEADER
-    info: dict = field(default_factory=dict)   # HEADER
-    packet: bytes = b""           # PACKET
+    info: dict = field(default_factory=dict)   # HEADER (version 2: empty if none was sent)
+    packets: tuple[bytes, ...] = ()            # PACKET
+    version: int = VERSION
+    has_info: bool = True         # HEADER: whether an info map came (version 1: always)
+
+    @property
+    def packet(self) -> bytes:
+        """The first (in version 1 the only) packet; b"" for a HEADER or END."""
+        return self.packets[0] if self.packets else b""
 
 
-def build_header_message(env: Envelope, stream_header: bytes, info: dict) -> list[bytes]:
+# ---------------------------------------------------------------- version 1
+
+def encode_info(info: dict) -> bytes:
+    """The info map as sent: the known keys only, sorted, msgpack."""
     blob = msgpack.packb({k: info[k] for k in sorted(info) if k in INFO_KEYS}, use_bin_type=True)
     if len(blob) > MAX_INFO_BYTES:
         raise WireError(f"info: {len(blob)} bytes, at most {MAX_INFO_BYTES}")
-    return [env.to_bytes(), bytes(stream_header), blob]
+    return blob
+
+
+def build_header_message(env: Envelope, stream_header: bytes, info: dict) -> list[bytes]:
+    return [env.to_bytes(), bytes(stream_header), encode_info(info)]
 
 
 def build_packet_message(env: Envelope, packet: bytes) -> list[bytes]:
@@ -105,12 +200,12 @@ def parse_envelope(frame: bytes) -> Envelope:
     if magic != MAGIC:
         raise WireError(f"envelope magic: {magic!r} is not {MAGIC!r}")
     if version != VERSION:
-        raise WireError(f"envelope version: {version}, this receiver reads {VERSION}")
+        raise WireError(f"envelope version: {version}, this receiver reads {VERSION} (and 2)")
     if kind not in KINDS:
         raise WireError(f"envelope kind: {kind} is not one of {sorted(KINDS)}")
     if flags or reserved:
         raise WireError("envelope flags/reserved: must be zero in version 1")
-    if pts_offset < 0 or pts_offset >= 1 << 40:
+    if pts_offset < 0 or pts_offset > MAX_PTS_OFFSET:
         raise WireError(f"envelope pts_offset: {pts_offset} is outside 0..2**40-1")
     return Envelope(kind, session, counter, send_us, pts_offset)
 
@@ -123,7 +218,7 @@ def parse_info(blob: bytes) -> dict:
         raw = msgpack.unpackb(blob, raw=False, strict_map_key=True,
                               max_str_len=256, max_bin_len=256, max_array_len=16, max_map_len=32,
                               max_ext_len=0)
-    except Exception as exc:           # msgpack raises several unrelated types on bad bytes
+    except Exception as exc:  # noqa: BLE001 - msgpack raises several unrelated types on bad bytes
         raise WireError(f"info: not a msgpack map: {type(exc).__name__}") from None
     if not isinstance(raw, dict):
         raise WireError(f"info: a msgpack {type(raw).__name__}, expected a map")
@@ -142,16 +237,13 @@ def parse_info(blob: bytes) -> dict:
         raise WireError(f"info model_port: {port} is outside 0..65535")
     if info.get("model_bytes", 0) < 0:
         raise WireError("info model_bytes: negative")
+    if not 0 <= info.get("max_delay_ms", 0) <= MAX_DELAY_MS:
+        raise WireError(f"info max_delay_ms: {info['max_delay_ms']} is outside 0..{MAX_DELAY_MS}")
     return info
 
 
-def parse_message(frames: list[bytes]) -> Message:
-    """One broadcast message from its frames; WireError on anything malformed.
-
-    Checks sizes only (and the info map): the stream header and packet bytes are
-    the bitstream decoder's to check, which it does field by field.
-    """
-    if not 1 <= len(frames) <= MAX_FRAMES:
+def _parse_v1(frames: list[bytes]) -> Message:
+    if len(frames) > MAX_FRAMES:
         raise WireError(f"message: {len(frames)} frames, a broadcast message has 1..{MAX_FRAMES}")
     env = parse_envelope(bytes(frames[0]))
     rest = [bytes(f) for f in frames[1:]]
@@ -167,10 +259,188 @@ def parse_message(frames: list[bytes]) -> Message:
             raise WireError(f"PACKET: {len(rest)} frames after the envelope, expected 1")
         if not 1 <= len(rest[0]) <= MAX_PACKET_BYTES:
             raise WireError(f"PACKET packet: {len(rest[0])} bytes, must be 1..{MAX_PACKET_BYTES}")
-        return Message(env, packet=rest[0])
+        return Message(env, packets=(rest[0],))
     if rest:
         raise WireError(f"END: {len(rest)} frames after the envelope, expected none")
     return Message(env)
+
+
+# ---------------------------------------------------------------- version 2: building
+
+def _uleb(value: int) -> bytes:
+    """Unsigned LEB128, shortest form: 7 bits a byte, least significant first."""
+    out = bytearray()
+    while True:
+        byte, value = value & 0x7F, value >> 7
+        out.append(byte | (0x80 if value else 0))
+        if not value:
+            return bytes(out)
+
+
+def packet_message(counter: int, send_ms: int, packets, pts_offset: int | None = None) -> list[bytes]:
+    """A version-2 PACKET message: ``packets`` (1..16 bitstream packets, in order) with the
+    first one's ``counter`` and the send time ``send_ms`` (both sent mod 2**16); the pts
+    offset only if given (spec: every message carrying an intra packet gives it)."""
+    packets = [bytes(p) for p in packets]
+    if not 1 <= len(packets) <= MAX_PACKETS_PER_MESSAGE:
+        raise WireError(f"PACKET: {len(packets)} packets, a message carries 1..{MAX_PACKETS_PER_MESSAGE}")
+    if any(not 1 <= len(p) <= MAX_PACKET_BYTES for p in packets):
+        raise WireError(f"PACKET packet: every packet is 1..{MAX_PACKET_BYTES} bytes")
+    if sum(map(len, packets)) > MAX_BATCH_PAYLOAD:
+        raise WireError(f"PACKET: {sum(map(len, packets))} bytes of packets, at most {MAX_BATCH_PAYLOAD}")
+    flags = len(packets) - 1
+    tail = b""
+    if pts_offset is not None:
+        if not 0 <= pts_offset <= MAX_PTS_OFFSET:
+            raise WireError(f"envelope pts_offset: {pts_offset} is outside 0..2**40-1")
+        flags |= _FLAG_OFFSET
+        tail = _uleb(pts_offset)
+    head = struct.pack("<BBHH", MAGIC2, (PACKET << 6) | flags, counter % COUNTER_MOD, send_ms % COUNTER_MOD)
+    lengths = b"".join(_uleb(len(p)) for p in packets[:-1])
+    return [head + tail + lengths + b"".join(packets)]
+
+
+def header_message(session: int, stream_header: bytes, info: dict | None = None,
+                   counter: int | None = None) -> list[bytes]:
+    """A version-2 HEADER message; ``info`` (the known keys) and ``counter`` (of the next
+    packet, sent mod 2**16) only if given."""
+    stream_header = bytes(stream_header)
+    if not STREAM_HEADER_MIN <= len(stream_header) <= STREAM_HEADER_MAX:
+        raise WireError(f"HEADER stream header: {len(stream_header)} bytes, must be "
+                        f"{STREAM_HEADER_MIN}..{STREAM_HEADER_MAX}")
+    flags = (_FLAG_COUNTER if counter is not None else 0) | (_FLAG_INFO if info is not None else 0)
+    out = struct.pack("<BBI", MAGIC2, (HEADER << 6) | flags, session & 0xFFFFFFFF)
+    if counter is not None:
+        out += struct.pack("<H", counter % COUNTER_MOD)
+    out += _uleb(len(stream_header)) + stream_header
+    if info is not None:
+        out += encode_info(info)
+    return [out]
+
+
+def end_message(session: int) -> list[bytes]:
+    """A version-2 END message: the session's stream has ended."""
+    return [struct.pack("<BBI", MAGIC2, END << 6, session & 0xFFFFFFFF)]
+
+
+# ---------------------------------------------------------------- version 2: parsing
+
+def unwrap_ms(ms16: int, now_ms: int) -> int:
+    """The time, in ms since the Unix epoch, that is ``ms16`` mod 2**16 and nearest ``now_ms``."""
+    step = (ms16 - now_ms) % COUNTER_MOD
+    return now_ms + (step - COUNTER_MOD if step >= COUNTER_MOD // 2 else step)
+
+
+def _read_uleb(data: bytes, pos: int, max_bytes: int, name: str) -> tuple[int, int]:
+    """(value, position after it) of the LEB128 number at ``pos``, at most ``max_bytes`` long."""
+    value = 0
+    for k in range(max_bytes):
+        if pos + k >= len(data):
+            raise WireError(f"{name}: the message ends inside it")
+        byte = data[pos + k]
+        value |= (byte & 0x7F) << (7 * k)
+        if not byte & 0x80:
+            return value, pos + k + 1
+    raise WireError(f"{name}: longer than {max_bytes} bytes")
+
+
+def _parse_v2_packet(data: bytes, flags: int, now_ms: int) -> Message:
+    if flags & 0x10:
+        raise WireError("envelope flags: PACKET bit 4 must be zero")
+    if len(data) < 6:
+        raise WireError(f"PACKET: {len(data)} bytes, at least 7 with one packet")
+    count = (flags & 0x0F) + 1
+    counter, ms16 = struct.unpack_from("<HH", data, 2)
+    pos, pts_offset = 6, None
+    if flags & _FLAG_OFFSET:
+        pts_offset, pos = _read_uleb(data, pos, _MAX_OFFSET_BYTES, "envelope pts_offset")
+        if pts_offset > MAX_PTS_OFFSET:
+            raise WireError(f"envelope pts_offset: {pts_offset} is outside 0..2**40-1")
+    lengths = []
+    for _ in range(count - 1):
+        n, pos = _read_uleb(data, pos, _MAX_LENGTH_BYTES, "PACKET length")
+        if not 1 <= n <= MAX_PACKET_BYTES:
+            raise WireError(f"PACKET length: {n}, must be 1..{MAX_PACKET_BYTES}")
+        lengths.append(n)
+    last = len(data) - pos - sum(lengths)
+    if not 1 <= last <= MAX_PACKET_BYTES:
+        raise WireError(f"PACKET packet: the last packet is {last} bytes, must be 1..{MAX_PACKET_BYTES}")
+    if sum(lengths) + last > MAX_BATCH_PAYLOAD:
+        raise WireError(f"PACKET: {sum(lengths) + last} bytes of packets, at most {MAX_BATCH_PAYLOAD}")
+    packets = []
+    for n in lengths + [last]:
+        packets.append(data[pos:pos + n])
+        pos += n
+    env = Envelope2(PACKET, counter=counter, send_us=unwrap_ms(ms16, now_ms) * 1000,
+                    pts_offset=pts_offset, count=count)
+    return Message(env, packets=tuple(packets), version=VERSION2)
+
+
+def _parse_v2_header(data: bytes, flags: int) -> Message:
+    if flags & 0x0F:
+        raise WireError("envelope flags: HEADER bits 3..0 must be zero")
+    if len(data) < 6:
+        raise WireError(f"HEADER: {len(data)} bytes, too short for its session")
+    (session,) = struct.unpack_from("<I", data, 2)
+    pos, counter = 6, None
+    if flags & _FLAG_COUNTER:
+        if len(data) < 8:
+            raise WireError(f"HEADER: {len(data)} bytes, too short for its counter")
+        (counter,) = struct.unpack_from("<H", data, 6)
+        pos = 8
+    size, pos = _read_uleb(data, pos, _MAX_LENGTH_BYTES, "HEADER stream header length")
+    if not STREAM_HEADER_MIN <= size <= STREAM_HEADER_MAX:
+        raise WireError(f"HEADER stream header: {size} bytes, must be {STREAM_HEADER_MIN}..{STREAM_HEADER_MAX}")
+    if pos + size > len(data):
+        raise WireError(f"HEADER stream header: {size} bytes, the message holds {len(data) - pos}")
+    stream_header, rest = data[pos:pos + size], data[pos + size:]
+    if flags & _FLAG_INFO:
+        if not rest:
+            raise WireError("info: flagged but empty")
+        info = parse_info(rest)
+    elif rest:
+        raise WireError(f"HEADER: {len(rest)} bytes after the stream header and no info flag")
+    else:
+        info = {}
+    env = Envelope2(HEADER, session=session, counter=counter)
+    return Message(env, stream_header=stream_header, info=info, version=VERSION2,
+                   has_info=bool(flags & _FLAG_INFO))
+
+
+def _parse_v2(frames: list[bytes], now_ms: int | None) -> Message:
+    if len(frames) != 1:
+        raise WireError(f"message: {len(frames)} frames, a version-2 message is 1")
+    data = bytes(frames[0])
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise WireError(f"message: {len(data)} bytes, at most {MAX_MESSAGE_BYTES}")
+    if len(data) < 2:
+        raise WireError(f"envelope: {len(data)} bytes, a version-2 message has at least 2")
+    kind, flags = data[1] >> 6, data[1] & 0x3F
+    if kind not in KINDS:
+        raise WireError(f"envelope kind: {kind} is not one of {sorted(KINDS)}")
+    if kind == PACKET:
+        return _parse_v2_packet(data, flags, time.time_ns() // 1_000_000 if now_ms is None else now_ms)
+    if kind == HEADER:
+        return _parse_v2_header(data, flags)
+    if flags:
+        raise WireError("envelope flags: END has none")
+    if len(data) != 6:
+        raise WireError(f"END: {len(data)} bytes, must be 6")
+    return Message(Envelope2(END, session=struct.unpack_from("<I", data, 2)[0]), version=VERSION2)
+
+
+def parse_message(frames: list[bytes], now_ms: int | None = None) -> Message:
+    """One broadcast message from its frames, of either version; WireError on anything malformed.
+
+    Checks sizes only (and the info map): the stream header and packet bytes are
+    the bitstream decoder's to check, which it does field by field. ``now_ms`` (default
+    the clock) is the receiver's time, against which a version-2 send time is unwrapped.
+    """
+    if not frames:
+        raise WireError(f"message: 0 frames, a broadcast message has 1..{MAX_FRAMES}")
+    if bytes(frames[0][:1]) == TOPIC2:
+        return _parse_v2(frames, now_ms)
+    return _parse_v1(frames)
 
 
 # ---------------------------------------------------------------- the model service
@@ -195,7 +465,7 @@ class ModelRequest:
         return _REQUEST.pack(REQUEST_MAGIC, VERSION, bytes.fromhex(self.model_id), self.offset, self.length)
 
     @classmethod
-    def from_bytes(cls, data: bytes) -> "ModelRequest":
+    def from_bytes(cls, data: bytes) -> ModelRequest:
         if len(data) != _REQUEST.size:
             raise WireError(f"model request: {len(data)} bytes, must be {_REQUEST.size}")
         magic, version, mid, offset, length = _REQUEST.unpack(data)
@@ -218,7 +488,7 @@ class ModelReply:
         return _REPLY.pack(REPLY_MAGIC, VERSION, self.status, self.total, self.offset)
 
     @classmethod
-    def from_bytes(cls, data: bytes) -> "ModelReply":
+    def from_bytes(cls, data: bytes) -> ModelReply:
         if len(data) != _REPLY.size:
             raise WireError(f"model reply: {len(data)} bytes, must be {_REPLY.size}")
         magic, version, status, total, offset = _REPLY.unpack(data)

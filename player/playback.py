@@ -34,6 +34,17 @@ Against a hostile stream (spec/wire.md, "Limits"; every counter is in the summar
 * the display catches up by skipping in one step, and every loop that waits or
   emits checks ``stop`` and ``timeout_s``: a pts jump (bounded by the timeline's
   ``MAX_PTS_GAP``, ``reanchored_gaps``) costs no more than its frames.
+
+The wire (spec/wire.md): the player reads versions 1 and 2. A version-2 publisher holds
+packets back up to ``max_delay_ms`` (its info map says how long, at most
+``wire.MAX_DELAY_MS``) to send several in one message, so the jitter buffer is that
+much longer: ``--jitter`` frames plus the aggregation delay in frames. Latency is
+measured from each frame's own time at the publisher (``Received.ready_us``), so it
+includes that wait. ``wire_kbps`` counts every byte of every ZeroMQ frame received
+(envelopes, headers, malformed messages), ``received_kbps`` the bitstream packets' bytes,
+both per second from the first message received to the last (``_rates``). A HEADER dropped because its model could not be fetched is
+handed to the receiver again after ``MODEL_RETRY_S`` (a version-2 publisher broadcasts
+its HEADER only every few seconds).
 """
 
 from __future__ import annotations
@@ -46,26 +57,51 @@ from collections import OrderedDict, deque
 
 import numpy as np
 import zmq
-
-from facecast.errors import FacecastError
 from facecast.net import wire
 from facecast.net.models import CHUNK_BYTES, ModelCache, ModelFetchError, fetch_model
-from facecast.net.receiver import ForeignModelError, LossModel, ModelPendingError, Receiver
-from facecast.net.sockets import MAX_BROADCAST_FRAME, Curve, configure, connect, endpoint_host
-from facecast.params import FrameParams
+from facecast.net.receiver import (
+    ForeignModelError,
+    LossModel,
+    ModelPendingError,
+    Receiver,
+)
+from facecast.net.sockets import (
+    MAX_BROADCAST_FRAME,
+    Curve,
+    configure,
+    connect,
+    endpoint_host,
+)
 from facecast.player.renderers import padded_c
 from facecast.player.timeline import Timeline
 from facecast.plugins.outputs import OutputFrame
 
-__all__ = ["Player", "percentile", "MAX_CANVAS_PIXELS", "MAX_CANVAS_SIDE", "MAX_COORD",
-           "MIN_RATE", "MAX_RATE", "MODEL_WAIT_S", "MAX_MODELS_HELD", "MAX_BAD_MODELS", "RCVHWM",
-           "MAX_SAMPLES", "MAX_SESSIONS"]
+from facecast.errors import FacecastError
+from facecast.params import FrameParams
+
+__all__ = [
+    "MAX_BAD_MODELS",
+    "MAX_CANVAS_PIXELS",
+    "MAX_CANVAS_SIDE",
+    "MAX_COORD",
+    "MAX_MODELS_HELD",
+    "MAX_RATE",
+    "MAX_SAMPLES",
+    "MAX_SESSIONS",
+    "MIN_RATE",
+    "MODEL_RETRY_S",
+    "MODEL_WAIT_S",
+    "RCVHWM",
+    "Player",
+    "percentile",
+]
 
 MAX_CANVAS_PIXELS = 1 << 21      # 2,097,152 pixels (1920x1080 fits): the largest canvas a pose may ask for
 MAX_CANVAS_SIDE = 4096           # pixels, either side (as --size)
 MAX_COORD = float(1 << 26)       # a landmark further from the canvas (pixels) is absurd: not drawn
 MIN_RATE, MAX_RATE = 1.0, 240.0  # frame rates (fps) the player shows (as --fps)
 MODEL_WAIT_S = 10.0              # seconds the SUB socket is left unread while a model is fetched
+MODEL_RETRY_S = 1.0              # a HEADER whose model fetch failed is tried again after this
 MAX_MODELS_HELD = 2              # models kept loaded (the newest used)
 MAX_BAD_MODELS = 1024            # model ids remembered as bad
 RCVHWM = 1000                    # messages queued in the SUB socket (then libzmq drops)
@@ -85,7 +121,7 @@ class _Cancelled(ModelFetchError):
 class _ModelJob:
     """Fetch (if the cache lacks it), load and warm one model, in a daemon thread."""
 
-    def __init__(self, player: "Player", model_id: str, endpoint: str | None):
+    def __init__(self, player: Player, model_id: str, endpoint: str | None):
         self.model_id, self.endpoint = model_id, endpoint
         self.done, self.cancel = threading.Event(), threading.Event()
         self.model = None
@@ -198,6 +234,9 @@ class Player:
         self.clamped_canvas = 0
         self.absurd_poses = 0
         self.fetched_model: str | None = None
+        self._retry: tuple[list[bytes], float] | None = None   # (HEADER, when to hand it back)
+        self._first_rx: float | None = None      # when the first and the last message were read
+        self._last_rx: float | None = None
         self._background = None
         self._shift = np.zeros(2)
         # Measurements over the newest MAX_SAMPLES (a long run, or a flood of frames, holds no more).
@@ -247,6 +286,11 @@ class Player:
         if not self.cache.has(model_id):
             endpoint = self.model_endpoint
             if endpoint is None:
+                if "model_port" not in info:
+                    # A version-2 HEADER may carry no info: no model service named yet is not
+                    # "none" (model_port 0); a later HEADER, or the welcome, names it.
+                    raise ModelFetchError(f"model {model_id}: not cached, and no HEADER of this "
+                                          "session has named a model service yet")
                 port = info.get("model_port", 0)
                 if not port:
                     raise ForeignModelError(f"{self.endpoint}: the stream needs model {model_id}, "
@@ -266,11 +310,13 @@ class Player:
             if job.fetched:
                 self.fetched_model = job.model_id
             if job.message is not None and not job.read_since:
-                self.feed(job.message, self._clock(), self._start)
+                self.feed(job.message, self._clock(), self._start, replay=True)
             return
         self.receiver.last_error = job.error
         if not job.bad:
-            self.model_fetch_errors += 1        # retried at the next HEADER naming it
+            self.model_fetch_errors += 1        # retried at the next HEADER naming it, or this one
+            if job.message is not None:
+                self._retry = (job.message, time.monotonic() + MODEL_RETRY_S)
         if job.bad:
             self.bad_models += 1
             self._bad[job.model_id] = job.error
@@ -364,7 +410,6 @@ class Player:
     def state(self) -> dict:
         r = self.receiver
         header = r.header
-        seconds = (self.rendered / self.timeline.out_fps) if self.rendered else 0
         return {
             "model": header.model_id if header else None,
             "state": ("playing" if self.rendered and not r.ended else
@@ -372,7 +417,7 @@ class Player:
             "frames": self.rendered,
             "fps": self.timeline.out_fps,
             "kbps": r.info.get("kbps"),
-            "received_kbps": round(8 * r.stats["packet_bytes"] / seconds / 1000, 3) if seconds else None,
+            **self._rates(),
             "lost_packets": r.stats["lost_packets"],
             "concealed_frames": self.concealed,
             "malformed": r.stats["malformed"],
@@ -381,10 +426,23 @@ class Player:
             "interp": self.interp.name,
         }
 
+    def _rates(self) -> dict:
+        """received_kbps (the bitstream packets) and wire_kbps (every byte of every frame),
+        both per second between the first and the last message received (the time
+        the socket was read, whatever the display did meanwhile): their ratio is the
+        wire's overhead."""
+        r = self.receiver
+        seconds = (self._last_rx - self._first_rx) if self._first_rx is not None else 0.0
+        if seconds <= 0:
+            return {"received_kbps": None, "wire_kbps": None}
+        return {"received_kbps": round(8 * r.stats["packet_bytes"] / seconds / 1000, 3),
+                "wire_kbps": round(8 * r.stats["wire_bytes"] / seconds / 1000, 3)}
+
     def summary(self) -> dict:
         r = self.receiver
         out = {
             "frames": self.rendered,
+            **self._rates(),
             "first_frame_s": None if self.first_frame_s is None else round(self.first_frame_s, 4),
             "first_decoded_s": None if self.first_decoded_s is None else round(self.first_decoded_s, 4),
             "lost_packets": r.stats["lost_packets"],
@@ -400,6 +458,8 @@ class Player:
             "interp": self.interp.name,
             "fps": self.timeline.out_fps,
             "jitter_frames": self.jitter_frames,
+            # The publisher's aggregation (its info's max_delay_ms), which the buffer grew by.
+            "max_delay_ms": r.info.get("max_delay_ms", 0),
             "session_first_s": list(self.session_first_s),
             "session_first_wall": list(self.session_first_wall),
             "first_message_s": self.first_message_s,
@@ -418,12 +478,17 @@ class Player:
 
     # ------------------------------------------------------------ the loop
 
-    def feed(self, frames: list[bytes], arrival: float, start: float) -> None:
-        """One message into the receiver and the timeline (arrival on the player's clock)."""
+    def feed(self, frames: list[bytes], arrival: float, start: float, replay: bool = False) -> None:
+        """One message into the receiver and the timeline (arrival on the player's clock);
+        ``replay``: a HEADER handed back, not counted again in the wire's bytes."""
         header_before, job_before = self.receiver.header, self._job
         if self.first_message_s is None:
             self.first_message_s = round((arrival - start) / self.speed, 4)
-        received = self.receiver.handle(frames, arrival)
+        if not replay:
+            self._last_rx = time.monotonic()
+            if self._first_rx is None:
+                self._first_rx = self._last_rx
+        received = self.receiver.handle(frames, arrival, replay=replay)
         if self._job is not None and self._job is not job_before:
             self._job.message = list(frames)       # this HEADER started a model job: kept for later
         for got in received:
@@ -433,10 +498,29 @@ class Player:
                 self._sessions_seen.add(got.session)
                 self.session_first_s.append(round((arrival - start) / self.speed, 4))
                 self.session_first_wall.append(round(time.time(), 4))
-            self.timeline.add(got.session, got.frame, got.send_us, arrival)
+            # Latency from the frame's own time (an aggregated packet waited at the publisher).
+            self.timeline.add(got.session, got.frame, got.send_us if got.ready_us is None else got.ready_us,
+                              arrival)
             self.network_ms.append(time.time_ns() / 1e6 - got.send_us / 1e3)
         if self.receiver.header is not header_before and self.receiver.header is not None:
-            self.timeline.set_rate(float(self.receiver.header.rate), self.out_fps, self.jitter_frames)
+            rate = float(self.receiver.header.rate)
+            self.timeline.set_rate(rate, self.out_fps, self._jitter_for(rate))
+
+    def _still_wanted(self, message: list[bytes]) -> bool:
+        """Whether a HEADER kept for a retry is still of the current session and not yet taken."""
+        try:
+            msg = wire.parse_message(message)
+        except wire.WireError:
+            return False
+        r = self.receiver
+        return msg.envelope.session == r.session and msg.stream_header != r.header_bytes
+
+    def _jitter_for(self, rate: float) -> int:
+        """The jitter buffer in frames: ``--jitter`` plus the publisher's aggregation delay
+        (its info's max_delay_ms, bounded by the parser), so a packet held back that long
+        still arrives before it is due."""
+        held_ms = self.receiver.info.get("max_delay_ms", 0)
+        return self.jitter_frames + math.ceil(held_ms * rate / 1000.0 - 1e-9)
 
     def emit(self, start: float, now: float) -> None:
         """Render one output frame (the next one) into the sinks."""
@@ -471,7 +555,8 @@ class Player:
     def _subscribe(self) -> zmq.Socket:
         sub = configure(self.ctx.socket(zmq.SUB), self.curve, server=False, max_frame=MAX_BROADCAST_FRAME)
         sub.setsockopt(zmq.RCVHWM, RCVHWM)
-        sub.setsockopt(zmq.SUBSCRIBE, wire.TOPIC)
+        for topic in wire.TOPICS:                  # every wire version, before connecting (the
+            sub.setsockopt(zmq.SUBSCRIBE, topic)   # publisher's welcome HEADER comes first)
         connect(sub, self.endpoint)
         return sub
 
@@ -514,6 +599,10 @@ class Player:
             last_message = time.monotonic()
         if self._job is not None and self._job.done.is_set():
             self._finish_job()
+        if self._retry is not None and self._job is None and time.monotonic() >= self._retry[1]:
+            message, self._retry = self._retry[0], None
+            if self._still_wanted(message):
+                self.feed(message, self._clock(), start, replay=True)
         return sub, last_message
 
     def _emit_due(self, start: float, last_due, stopped, frames: int | None):
