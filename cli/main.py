@@ -6,16 +6,18 @@ import argparse
 import os
 import sys
 from dataclasses import replace
+from pathlib import Path
 
-from facecast.cli import enrol, label, landmarks, net, perceptual, speech, track
+from facecast.cli import batch, enrol, label, landmarks, net, perceptual, speech, track
 from facecast.cli.args import emit, fraction, key_value, number_in, positive_int
+from facecast.cli.batch import SCHEDULER_HELP, build_runner, memory_size
 from facecast.cli.codec import add_commands, add_eval_codec
 from facecast.cli.segments import add_eval as add_eval_segments
 from facecast.errors import FacecastError, ModelError
 
 # Each area adds its own commands from its own module (tracking, network, speech,
 # perceptual test), so that the CLI is not one long file.
-AREAS = (landmarks, label, enrol, track, net, speech, perceptual)
+AREAS = (landmarks, label, enrol, track, net, speech, perceptual, batch)
 
 
 def cmd_build(args) -> int:
@@ -31,12 +33,18 @@ def cmd_build(args) -> int:
     if args.labels is not None:
         from facecast.corpus.reader import read_labelled_list
         frames = read_labelled_list(args.labels)
-    model, report = build_model(corpus, variance=args.variance, count=args.count,
-                                reference=args.reference, reference_params=params,
-                                sub_variance=args.sub_variance, pca_method=args.pca,
-                                progress=not args.quiet, frames=frames,
-                                segments=args.segments, segment_params=dict(args.segment_param or []),
-                                points=points, centre=args.centre_clips)
+    # The textures on disk go beside the model unless told: a folder meant for big files,
+    # and on a cluster the one the workers share with this machine.
+    scratch = args.scratch if args.scratch is not None else Path(args.output).parent
+    with build_runner(args.scheduler, args.memory) as runner:
+        model, report = build_model(corpus, variance=args.variance, count=args.count,
+                                    reference=args.reference, reference_params=params,
+                                    sub_variance=args.sub_variance, pca_method=args.pca,
+                                    progress=not args.quiet, frames=frames,
+                                    segments=args.segments,
+                                    segment_params=dict(args.segment_param or []),
+                                    points=points, centre=args.centre_clips, memory=args.memory,
+                                    textures=args.textures, runner=runner, scratch=scratch)
     model_id = save_model(model, args.output)
     _store_fitting_appearance(replace(model, model_id=model_id), args.output, corpus, args.quiet)
     segments = "".join(f", {s.name} {s.n_modes} modes ({s.n_open} open frames)"
@@ -157,6 +165,16 @@ def _add_build(sub) -> None:
     p.add_argument("--centre-clips", action="store_true",
                    help="remove each clip's mean before the PCAs: model the variation inside "
                         "recordings, not between them (for synthesis)")
+    p.add_argument("--memory", type=memory_size, default=None, metavar="SIZE",
+                   help="memory the build may use, e.g. 4G (default); the textures go to disk "
+                        "when the in-memory build would not fit")
+    p.add_argument("--textures", default="auto", choices=["auto", "memory", "disk"],
+                   help="where the training textures are kept: auto (memory while it fits "
+                        "--memory), memory, or disk (the out-of-core build)")
+    p.add_argument("--scratch", type=Path, default=None, metavar="DIR",
+                   help="folder for the textures on disk (default: the model's folder)")
+    p.add_argument("--scheduler", default=None, metavar="local[:N]|ADDRESS",
+                   help="build out of core on Dask: " + SCHEDULER_HELP)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_build)
 

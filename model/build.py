@@ -4,6 +4,12 @@ Two passes over the corpus: the first reads only landmarks (the shape model and
 the reference shape need nothing else), the second decodes video clip by clip
 and shape-normalises each frame straight into one preallocated float32 matrix,
 so memory is the appearance matrix and one decoded clip, never the raw video.
+
+Where that matrix would not fit the memory budget (``memory``, 4 GiB unless told),
+the second pass writes the textures to scratch files instead and the appearance PCA
+reads them back in blocks (model/outofcore.py); the shape PCA, the reference and the
+combined PCA are the same either way. ``choose_textures`` decides, before any video
+is decoded.
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from facecast.model import outofcore
 from facecast.model.combined import Model
 from facecast.model.pca import PCA, modes_for, pca
 from facecast.model.pointsets import take_points
@@ -32,6 +39,11 @@ from facecast.progress import track
 # Border, in pixels, around the reference shape inside its texture: room for the
 # renderer's 4-pixel ring of edge copies (combined.texture_fill).
 REFERENCE_MARGIN = 5
+
+# The memory a build may use unless told (``--memory``): the in-memory build fits it to
+# about 12,000 GRID frames; beyond, the textures go to disk.
+DEFAULT_MEMORY = 4 * outofcore.GIB
+TEXTURES = ("auto", "memory", "disk")
 
 
 @dataclass(frozen=True)
@@ -177,6 +189,44 @@ class _BuildOptions:
     segments: str
     points: tuple[int, ...] | None
     centre: bool
+    memory: int = DEFAULT_MEMORY
+    textures: str = "auto"
+    runner: object | None = None
+    scratch: object | None = None
+
+
+def choose_textures(textures: str, n: int, d: int, memory: int, pca_method: str,
+                    distributed: bool) -> str:
+    """Where the build keeps its training textures: "memory" (one matrix, today's build,
+    and its Gram or randomised PCA) or "disk" (scratch files, the out-of-core PCA).
+
+    "auto" keeps them in memory while the in-memory build's peak (``in_memory_bytes``)
+    fits ``memory`` and on disk beyond; a Dask build (``distributed``) is always on disk,
+    where its workers write them. A choice that breaks the budget, or a PCA method that
+    needs the matrix with the textures on disk, is an error naming the argument."""
+    if textures not in TEXTURES:
+        raise ModelError(f"textures: expected auto, memory or disk, got {textures!r}")
+    need = outofcore.in_memory_bytes(n, d)
+    explicit_pca = pca_method != "auto"
+    if distributed:
+        if textures == "memory" or explicit_pca:
+            raise ModelError("scheduler: a build on a Dask cluster keeps its textures on disk "
+                             "(out of core); --textures memory and --pca gram|randomized need "
+                             "them in this process")
+        return "disk"
+    if textures == "disk":
+        if explicit_pca:
+            raise ModelError(f"pca: {pca_method!r} needs the textures in memory; with --textures "
+                             "disk the appearance PCA is the out-of-core one (leave --pca auto)")
+        return "disk"
+    if textures == "memory" or explicit_pca:
+        if need > memory:
+            raise ModelError(f"memory: the in-memory build of {n} frames needs about "
+                             f"{outofcore.describe(need)}, over the budget of "
+                             f"{outofcore.describe(memory)}; raise --memory, or leave --textures "
+                             "and --pca at auto to build out of core")
+        return "memory"
+    return "memory" if need <= memory else "disk"
 
 
 def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None,
@@ -185,7 +235,8 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
                 progress: bool = True, frames: Sequence[tuple[str, int]] | None = None,
                 segments: str = "whole", segment_params: Mapping[str, float] | None = None,
                 points: tuple[int, ...] | None = None, centre: bool = False,
-                ) -> tuple[Model, FrameReport]:
+                memory: int | None = None, textures: str = "auto", runner=None,
+                scratch=None) -> tuple[Model, FrameReport]:
     """Build the combined model of ``corpus``.
 
     Parameters
@@ -206,11 +257,19 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
         (codec/pointsets.py); stored in ``meta["points"]``.
     centre : remove each clip's mean (aligned shape and texture) before the PCAs,
         so the modes describe variation within recordings (``centre_clips``).
+    memory : bytes the build may use (default ``DEFAULT_MEMORY``, 4 GiB).
+    textures : "auto", "memory" or "disk": where the training textures are kept
+        (``choose_textures``); "disk" is the out-of-core build (model/outofcore.py).
+    runner : where the out-of-core work runs: None for this process, or a
+        ``facecast.model.engine.DaskRunner`` (a Dask cluster).
+    scratch : folder for the textures on disk (default: the system's temporary folder).
     """
     options = _BuildOptions(variance=variance, count=count,
                             sub_variance=variance if sub_variance is None else sub_variance,
                             reference=reference, pca_method=pca_method, frames=frames,
-                            segments=segments, points=points, centre=centre)
+                            segments=segments, points=points, centre=centre,
+                            memory=DEFAULT_MEMORY if memory is None else int(memory),
+                            textures=textures, runner=runner, scratch=scratch)
     if centre and frames is not None:
         raise ModelError("centre: a clip's mean needs its whole recording, not a few labelled frames")
     training = collect_shapes(corpus, progress, only=frames, points=points)
@@ -221,12 +280,24 @@ def build_model(corpus: Corpus, variance: float = 0.95, count: int | None = None
     ref, params = make_reference(mean, reference, reference_params, reference_area(training.shapes))
     specs, seg_params = resolve_specs(segments, segment_params, p)
     plans = plan_segments(specs, aligned, mean, ref.points)
-    app_pca, b_a = _appearance_model(corpus, ref, training, specs, aligned, options, progress)
+    where = choose_textures(options.textures, n, 3 * ref.n_pixels, options.memory, pca_method,
+                            runner is not None)
+    if where == "memory":
+        app_pca, b_a = _appearance_model(corpus, ref, training, specs, aligned, options, progress)
+        out_of_core = None
+    else:
+        outofcore.check_out_of_core_fits(n, 3 * ref.n_pixels, len(used), centre, options.memory)
+        app_pca, b_a, out_of_core = outofcore.appearance_out_of_core(
+            corpus, ref, training.frames, owned_pixel_weights(specs, ref, aligned), centre, points,
+            options.sub_variance, runner or outofcore.LocalRunner(), options.scratch, progress)
     b_s = (aligned.reshape(n, 2 * p) - shape_pca.mean) @ shape_pca.components
     w_s = shape_weight_of(shape_pca, app_pca)
     q, q_var, q_total = combined_pca(b_s, b_a, w_s, variance, count)
     meta = _model_meta(corpus, training, used, options, params, seg_params,
                        shape_pca, app_pca, q_var, q_total)
+    if out_of_core is not None:
+        # Only here, so a model built in memory has the meta (and the id) it always had.
+        meta["appearance_pca"] = out_of_core
     model = _assemble_model(shape_pca, app_pca, ref, w_s, q, q_var, meta, training, used)
     if plans:
         c_all = np.concatenate([w_s * b_s, b_a], axis=1) @ q

@@ -34,6 +34,8 @@ SUBSYSTEM_ERRORS = {
     "facecast.corpus.landmark_import": {"LandmarkImportError": ("errors.FacecastError", "ValueError")},
     "facecast.track.detect": {"DetectorError": ("errors.FacecastError", "RuntimeError")},
     "facecast.http": {"Refused": ("errors.FacecastError", "ValueError")},
+    "facecast.model.engine": {"SchedulerError": ("errors.FacecastError", "ValueError")},
+    "facecast.evaluation.batch": {"BatchError": ("errors.FacecastError", "ValueError")},
     "facecast.enrol.detect": {"LandmarksExtraMissing": ("errors.FacecastError", "ImportError")},
     "facecast.enrol.label": {"LabelError": ("errors.FacecastError", "ValueError")},
     "facecast.net.sockets": {"NetError": ("errors.FacecastError", "OSError")},
