@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from facecast.cli.args import emit, frame_size, frames_per_packet, interval_seconds, kbit_rate, positive_int
+from facecast.cli.args import emit, frame_size, frames_per_packet, interval_seconds, kbit_rate, number_in, positive_int
 from facecast.model.segments import owns_pixels
 from facecast.errors import ModelError
 from facecast.model.clips import input_params
@@ -52,12 +52,15 @@ def cmd_encode(args) -> int:
     if with_segments:
         from facecast.model.segments import sequence_with_segments
         seq = sequence_with_segments(model, seq, item.images, item.landmarks)
+    options = dict(intra_seconds=args.intra, frames_per_packet=args.frames_per_packet,
+                   repeat_intra=args.repeat_intra)
     if args.one_pass:
-        settings, schedule = plan_stream(model, args.kbps, rate, intra_seconds=args.intra,
-                                         frames_per_packet=args.frames_per_packet), {}
+        settings, schedule = plan_stream(model, args.kbps, rate, **options), {}
     else:
-        settings, schedule = plan_two_pass(model, args.kbps, seq, rate, intra_seconds=args.intra,
-                                           frames_per_packet=args.frames_per_packet)
+        settings, schedule = plan_two_pass(model, args.kbps, seq, rate, **options)
+    if args.repeat_intra and settings.header.long_term is None:
+        raise ModelError("--repeat-intra: this stream has no predicted packets to protect (one "
+                         "packet per intra period); give --frames-per-packet, e.g. 1")
     encoder, packets = encode_all(settings, seq.frames(), schedule)
     if with_segments:
         # The segments code a residual on the render of the c the decoder holds: now
@@ -330,6 +333,10 @@ def add_commands(subparsers) -> None:
                                  "parameter file (pose, c, fps[, pts])")
     p.add_argument("-o", "--output", required=True, help="stream file to write (.fcs)")
     _stream_options(p)
+    p.add_argument("--repeat-intra", type=number_in(0, 126, "packets", kind=int), default=0, metavar="N",
+                   help="send each intra packet again after the N-th packet that follows it "
+                        "(0: never): for links losing more than about 10%% of packets, or in "
+                        "bursts (README \"Loss\"); N below the packets between intra packets")
     p.add_argument("--clip", default=None,
                    help="which clip of a corpus folder (default: the first; taken as 25 fps, as GRID)")
     p.add_argument("--one-pass", action="store_true",

@@ -103,7 +103,18 @@ def _curve_options(p, server: bool, client: bool) -> None:
 # ---------------------------------------------------------------- serve
 
 
-def _serve_source(args, model, stop):
+def _stream_model(path, model, served):
+    """The model a stream file is decoded with here: MODEL, or the codec model served in its
+    place when the file was encoded with that one (``facecast encode CODEC_MODEL``)."""
+    from facecast.codec.bitstream import read_stream
+
+    header, _ = read_stream(path)
+    if served.stands_for is not None and header.model_id == served.model_id:
+        return served.load()
+    return model
+
+
+def _serve_source(args, model, stop, served):
     """The source SOURCE names: a stream file, a parameter file or corpus clip (encoded
     here), or video tracked live (a video file, a capture device, a URL)."""
     from facecast.net.publisher import VIDEO_SUFFIXES, encoded_source, stream_source, tracked_video_source
@@ -126,7 +137,7 @@ def _serve_source(args, model, stop):
         if args.kbps is not None:
             print(f"facecast: warning: {path} is a stream file, sent as encoded; --kbps ignored",
                   file=sys.stderr)
-        return stream_source(path, model)
+        return stream_source(path, _stream_model(path, model, served))
     if args.kbps is None:
         raise ParamFileError(f"{path}: a parameter file or corpus clip is encoded here: give --kbps")
     return encoded_source(model, path, args.kbps, args.intra, args.frames_per_packet, args.clip,
@@ -142,6 +153,7 @@ def _tracking_summary(report: dict) -> str:
 
 def cmd_serve(args) -> int:
     from facecast.model.modelio import load_model
+    from facecast.net.models import served_model
     from facecast.net.publisher import Publisher
     from facecast.net.sockets import load_curve
     from facecast.track.precompute import blas_threads
@@ -152,12 +164,16 @@ def cmd_serve(args) -> int:
     # One BLAS thread for the whole live process (the tracker's matrices, its fits, the
     # encoder): on a loaded machine a second thread waits for a core (README "Broadcast").
     with signals as stop, blas_threads(1):
-        source = _serve_source(args, model, stop)
+        # What receivers fetch: the codec model (about a tenth of the file) unless --full-model.
+        # The source is still made with the full model (the tracker needs its modes).
+        served = served_model(model, args.model, full=args.full_model)
+        source = _serve_source(args, model, stop, served)
         try:
-            pub = Publisher(args.model, args.bind, curve, args.model_bind, max_delay_ms=args.wire_delay)
+            pub = Publisher(served, args.bind, curve, args.model_bind, max_delay_ms=args.wire_delay)
             try:
                 start = {"bound": pub.endpoint, "model_service": pub.model_endpoint,
-                         "model_id": pub.model_id, "session": pub.session, "source": source.name,
+                         "model_id": pub.model_id, "model_bytes": len(pub.model_bytes),
+                         "model_served": served.how, "session": pub.session, "source": source.name,
                          "kbps": source.kbps, "periods": source.periods}
                 if source.live is not None:
                     start.update(live=True, rate=str(source.header.rate),
@@ -326,10 +342,18 @@ def _size(text: str):
     return size(text)
 
 
+_MODEL_BIND_HELP = ("endpoint of the model service, from which receivers lacking the model fetch "
+                    "it (default: where --bind binds, on a free port: tcp://*:P serves it on every "
+                    "interface, tcp://HOST:P on HOST's; receivers connect to the --bind host at the "
+                    "port the stream header names, so one bound elsewhere needs their "
+                    "--model-endpoint; spec/wire.md \"Model service\")")
+
+
 def add_commands(subparsers) -> None:
     """Add ``serve``, ``relay``, ``play`` and ``keygen``."""
     p = subparsers.add_parser("serve", help="broadcast a stream in real time on a ZeroMQ PUB socket")
-    p.add_argument("model", help="the model file the stream is for (served to receivers that lack it)")
+    p.add_argument("model", help="the model file the stream is made with (its codec model is served to "
+                                 "receivers that lack it, unless --full-model)")
     p.add_argument("input", metavar="SOURCE",
                    help="a stream file (.fcs), a parameter file (.npz) or a corpus folder "
                         "(encoded here at --kbps); or video tracked live and encoded one-pass: a "
@@ -358,8 +382,12 @@ def add_commands(subparsers) -> None:
     p.add_argument("--clip", default=None, help="which clip of a corpus folder (default the first)")
     p.add_argument("--two-pass", action="store_true",
                    help="plan the rate from the input itself (slower to start; default one-pass, live)")
-    p.add_argument("--model-bind", default=None,
-                   help="endpoint of the model service (default: the same host, a free port)")
+    p.add_argument("--model-bind", default=None, metavar="ENDPOINT",
+                   help=_MODEL_BIND_HELP)
+    p.add_argument("--full-model", action="store_true",
+                   help="serve MODEL itself to receivers that lack it, not its codec model (by "
+                        "default a full model's codec model, about a tenth of its size, is made once, kept "
+                        "beside it as MODEL.codec.fcm, and named by the streams; README \"Broadcast\")")
     p.add_argument("--speed", type=_speed, default=1.0,
                    help="send this many times faster (tests; a video file plays faster, a live "
                         "source cannot)")
@@ -373,7 +401,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("--connect", required=True, help="upstream endpoint (a publisher or relay)")
     p.add_argument("--bind", required=True, help="downstream endpoint to bind")
     p.add_argument("--cache", default=None, help="model cache folder (default ~/.cache/facecast/models)")
-    p.add_argument("--model-bind", default=None, help="endpoint of this relay's model service")
+    p.add_argument("--model-bind", default=None, metavar="ENDPOINT", help=_MODEL_BIND_HELP)
     p.add_argument("--model-endpoint", default=None,
                    help="upstream model service (default: the upstream host, the port its HEADER names)")
     p.add_argument("--json", action="store_true", help="print counts as JSON at the end")

@@ -379,10 +379,15 @@ def _load_segments(meta: dict, a: dict, p: int, path) -> tuple:
 
 
 def model_info(model: Model) -> dict:
-    """The summary ``facecast info`` prints."""
+    """The summary ``facecast info`` prints. Of a codec model (``facecast compact``) too: its
+    ``t_appearance`` is then the folded basis's width, t, and ``source_model_id`` names the
+    full model it was made from."""
     meta = model.meta
+    codec = meta.get("format") == CODEC_FORMAT
     return {
         "model_id": model.model_id,
+        "format": "codec model" if codec else "model",
+        "source_model_id": meta.get("source_model_id") if codec else None,
         "n_train": meta.get("n_train"),
         "n_landmarks": model.n_landmarks,
         "n_pixels": model.reference.n_pixels,

@@ -15,6 +15,13 @@ folder holds at most ``MODEL_CACHE_DISK_BYTES`` and the memory cache at most
 that failed its checks is remembered by id (``MAX_BAD_MODELS`` of them), so it is not
 fetched and parsed again at every stream header: for good if its hash held (the id
 names that content, so it can never pass), else for ``BAD_MODEL_RETRY_S`` seconds.
+
+What a publisher serves (``served_model``): a full model file is 43 MB for 100 GRID
+clips, its codec model (``facecast compact``) 3.3 MB and decodes the same streams, so a
+publisher serves the codec model, made once and kept beside the model as
+``MODEL.codec.fcm`` (checked against the full model's id, rebuilt when it names another),
+and the streams it sends name the codec model's id. A model whose streams the codec
+model cannot decode (one with segments) is served whole.
 """
 
 from __future__ import annotations
@@ -26,11 +33,12 @@ import stat
 import threading
 import time
 from collections import OrderedDict
+from dataclasses import dataclass
 from pathlib import Path
 
 import zmq
 
-from facecast.errors import ModelFileError
+from facecast.errors import ModelError, ModelFileError
 from facecast.files import atomic_path, read_regular
 from facecast.model.modelfile import MAX_MODEL_BYTES
 from facecast.net import wire
@@ -39,7 +47,7 @@ from facecast.net.sockets import MAX_REPLY_FRAME, Curve, NetError, configure
 __all__ = ["ModelCache", "ModelFetchError", "default_cache_dir", "verify_model_bytes",
            "answer_request", "fetch_model", "CHUNK_BYTES", "MAX_MODEL_BYTES",
            "MODEL_CACHE_DISK_BYTES", "MODEL_CACHE_MEMORY_BYTES", "MAX_BAD_MODELS",
-           "BAD_MODEL_RETRY_S"]
+           "BAD_MODEL_RETRY_S", "CODEC_SUFFIX", "ServedModel", "codec_model_path", "served_model"]
 
 CHUNK_BYTES = 256 * 1024
 MODEL_CACHE_DISK_BYTES = 1 << 30        # the cache folder's models, in all (8 of the largest)
@@ -51,6 +59,9 @@ STALE_PART_S = 3600.0                   # a temporary file left this long by a c
 
 _ID = re.compile(r"[0-9a-f]{32}\Z")
 _CACHED = re.compile(r"[0-9a-f]{32}\.fcm\Z")
+
+
+CODEC_SUFFIX = ".codec.fcm"            # MODEL.codec.fcm: the codec model kept beside MODEL
 
 
 class ModelFetchError(NetError):
@@ -382,3 +393,123 @@ def fetch_model(ctx: zmq.Context, endpoint: str, model_id: str, cache: ModelCach
         if progress:
             progress(offset, total)
     return cache.store(model_id, b"".join(parts))
+
+
+# ---------------------------------------------------------------- what a publisher serves
+
+
+@dataclass(frozen=True)
+class ServedModel:
+    """A model file a publisher serves: its bytes and id, and ``stands_for``, the id of the
+    model the streams are made with when this one decodes them in its place (a codec model
+    for its full model; None: it is that model); ``how`` says which it is, in words."""
+
+    data: bytes
+    model_id: str
+    stands_for: str | None = None
+    path: Path | None = None
+    how: str = ""
+
+    @classmethod
+    def of_file(cls, path, how: str = "the model file") -> ServedModel:
+        """A model file served as it is (its id is its trailer's first 16 bytes)."""
+        data = Path(path).read_bytes()
+        return cls(data, data[-32:-16].hex(), None, Path(path), how)
+
+    def load(self):
+        """The served file as a Model (every check of load_model), from its bytes here."""
+        import tempfile
+
+        from facecast.model.modelio import load_model
+
+        with tempfile.TemporaryDirectory(prefix="facecast-served-") as folder:
+            copy = Path(folder) / f"{self.model_id}.fcm"
+            copy.write_bytes(self.data)
+            return load_model(copy)
+
+
+def codec_model_path(model_path) -> Path:
+    """Where the codec model of ``model_path`` is kept: beside it, as ``MODEL.codec.fcm``."""
+    return Path(f"{os.fspath(model_path)}{CODEC_SUFFIX}")
+
+
+def served_model(model, model_path, full: bool = False) -> ServedModel:
+    """What a publisher of streams made with ``model`` (read from ``model_path``) serves.
+
+    Its codec model, read from beside it when that one was made from this very model, else
+    made and kept there. ``model_path`` itself when ``full`` (``serve --full-model``), when it
+    is a codec model already, or when its codec model cannot stand in for it (the reason
+    is in ``how``)."""
+    from facecast.model.modelio import CODEC_FORMAT
+
+    if full:
+        return ServedModel.of_file(model_path, "the full model (--full-model)")
+    if model.meta.get("format") == CODEC_FORMAT:
+        return ServedModel.of_file(model_path, "a codec model")
+    if model.segments:
+        # A stream of a segment model codes the segments' weights; the codec model has none.
+        return ServedModel.of_file(model_path, "the full model: its streams carry segment weights, "
+                                               "which a codec model does not hold")
+    cached = _cached_codec_model(codec_model_path(model_path), model)
+    if cached is not None:
+        return cached
+    try:
+        return _made_codec_model(model, codec_model_path(model_path))
+    except ModelError as exc:           # a model compact refuses (too many pixels, too large)
+        return ServedModel.of_file(model_path, f"the full model: no codec model: {exc}")
+
+
+def _cached_codec_model(path: Path, model) -> ServedModel | None:
+    """The codec model kept at ``path`` if it is one, sound, and made from all of ``model``;
+    else None (absent, damaged, another version, or from another model: made again)."""
+    from facecast.model.modelio import CODEC_FORMAT, load_model
+
+    try:
+        data = read_regular(path, MAX_MODEL_BYTES, "MAX_MODEL_BYTES")
+        kept = load_model(path)
+    except (OSError, ModelFileError):
+        return None
+    meta = kept.meta
+    if (meta.get("format") != CODEC_FORMAT or meta.get("source_model_id") != model.model_id
+            or meta.get("components") != model.t_combined or data[-32:-16].hex() != kept.model_id):
+        return None                     # (the last: replaced between the two reads)
+    return ServedModel(data, kept.model_id, model.model_id, path, f"its codec model, read from {path}")
+
+
+def _made_codec_model(model, path: Path) -> ServedModel:
+    """``model``'s codec model, made now and kept at ``path`` (written atomically: a reader
+    sees the old file or the new, never part of one); held in memory only if the folder
+    cannot take it."""
+    from facecast.model.compact import save_compact
+
+    try:
+        model_id = save_compact(model, path)
+        data = read_regular(path, MAX_MODEL_BYTES, "MAX_MODEL_BYTES")
+        how = f"its codec model, made and kept in {path}"
+    except (OSError, ModelFileError) as exc:
+        # A read-only folder or a full disk: serve it all the same, made again at each start.
+        import tempfile
+        with tempfile.TemporaryDirectory(prefix="facecast-codec-") as folder:
+            model_id = save_compact(model, Path(folder) / "codec.fcm")
+            data = (Path(folder) / "codec.fcm").read_bytes()
+        why = getattr(exc, "strerror", None) or str(exc)
+        how = f"its codec model, made ({path} not written: {why})"
+    return ServedModel(data, model_id, model.model_id, path, how)
+
+
+def model_service_bind(endpoint: str) -> str | None:
+    """Where a model service binds beside a broadcast bound at ``endpoint`` (the socket's
+    last endpoint): the same interface, every interface for a wildcard (``tcp://*:P`` binds
+    ``tcp://0.0.0.0:P``), on a free port; None for an endpoint that is not tcp://, whose
+    receivers need ``--model-endpoint``."""
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(endpoint)
+    if parts.scheme != "tcp" or not parts.hostname:
+        return None
+    host = parts.hostname
+    if host in ("*", "0.0.0.0", "::"):
+        host = "*"
+    elif ":" in host:
+        host = f"[{host}]"              # an IPv6 address, bracketed again
+    return f"tcp://{host}:*"

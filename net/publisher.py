@@ -3,6 +3,15 @@
     pub = Publisher(model_path, "tcp://127.0.0.1:*")      # binds PUB and the model service
     pub.run(source, loop=True, stop=event)                  # until the source ends or stop is set
 
+    pub = Publisher(served_model(model, model_path), ...)   # serves the codec model instead
+
+The model service serves one model file: the one given, or a ``ServedModel``
+(net/models.py ``served_model``: a full model's codec model, which decodes its streams,
+about a tenth of its size); a stream made with the full model is then sent naming the codec
+model's id, the one thing in it that differs. The service binds beside the broadcast
+(``model_service_bind``: the same interface, every interface for ``tcp://*:P``), or
+at ``model_bind``.
+
 A **source** is a stream header and an iterable of ``Packet`` (codec/bitstream.py)
 with pts, frame count and send time: a stream file (``stream_source``), a
 parameter file or corpus clip encoded here (``encoded_source``), a live encoder
@@ -41,11 +50,11 @@ from facecast.codec.bitstream import Decoder, Packet, StreamHeader, read_stream
 from facecast.errors import BitstreamError, ModelError
 from facecast.net.batch import Batcher
 from facecast.corpus.reader import VIDEO_SUFFIXES   # re-exported: what serve takes for a video
-from facecast.net.models import MODEL_SNDHWM, answer_request
-from facecast.net.sockets import MAX_REQUEST_FRAME, Curve, NetError, bind, configure, endpoint_host
+from facecast.net.models import MODEL_SNDHWM, ServedModel, answer_request, model_service_bind
+from facecast.net.sockets import MAX_REQUEST_FRAME, Curve, NetError, bind, configure
 
 __all__ = ["MAX_DELAY_S", "VIDEO_SUFFIXES", "LiveTracking", "Publisher", "Source", "encoded_source",
-           "live_source", "stream_source", "tracked_video_source"]
+           "live_source", "named_for", "stream_source", "tracked_video_source"]
 
 # The frame budget: a tracked frame's fit ends at most this long after its capture.
 MAX_DELAY_S = 0.1
@@ -245,17 +254,28 @@ def tracked_video_source(model, model_path, path, kbps: float, intra_seconds: fl
     return source
 
 
+def named_for(source: Source, model_id: str) -> Source:
+    """``source`` sent naming ``model_id``: a stream of a full model is a stream of its codec
+    model (same combined variances, no segments), but for the model id in its header."""
+    return replace(source, header=replace(source.header, model_id=model_id))
+
+
 class Publisher:
     """An XPUB socket for the broadcast and a ROUTER socket serving the model file.
 
-    ``max_delay_ms``: how long a packet may wait to share a message (spec/wire.md,
-    "Aggregation"; 0, the default here, one message a packet; ``facecast serve`` 120)."""
+    ``model``: the model file's path, or a ``ServedModel`` (a codec model standing in for
+    the full model the sources are made with; their streams are sent naming it).
+    ``model_bind``: where the model service binds (default ``model_service_bind``: beside
+    the broadcast, a free port). ``max_delay_ms``: how long a packet may wait to share a
+    message (spec/wire.md, "Aggregation"; 0, the default here, one message a packet;
+    ``facecast serve`` 120)."""
 
-    def __init__(self, model_path, bind_endpoint: str, curve: Curve | None = None,
+    def __init__(self, model, bind_endpoint: str, curve: Curve | None = None,
                  model_bind: str | None = None, ctx: zmq.Context | None = None,
                  session: int | None = None, max_delay_ms: int = 0):
-        self.model_bytes = Path(model_path).read_bytes()
-        self.model_id = self.model_bytes[-32:-16].hex()
+        self.served = model if isinstance(model, ServedModel) else ServedModel.of_file(model)
+        self.model_bytes = self.served.data
+        self.model_id = self.served.model_id
         self.ctx = ctx or zmq.Context.instance()
         # XPUB for its welcome message; what subscribers send it is at most a request's size.
         self.pub = configure(self.ctx.socket(zmq.XPUB), curve, server=True, max_frame=MAX_REQUEST_FRAME)
@@ -267,9 +287,8 @@ class Publisher:
         # asks and never reads has at most MODEL_SNDHWM replies queued.
         self.models.setsockopt(zmq.SNDHWM, MODEL_SNDHWM)
         if model_bind is None:
-            model_bind = f"tcp://{endpoint_host(self.endpoint)}:*" if self.endpoint.startswith("tcp://") \
-                else None
-        self.model_endpoint = bind(self.models, model_bind) if model_bind else None
+            model_bind = model_service_bind(self.endpoint)
+        self.model_endpoint = self._bind_model_service(model_bind) if model_bind else None
         self.model_port = int(self.model_endpoint.rsplit(":", 1)[1]) if self.model_endpoint and \
             self.model_endpoint.startswith("tcp://") else 0
         self.session = secrets.randbits(32) if session is None else session
@@ -278,6 +297,15 @@ class Publisher:
         self.stats = {"packets": 0, "headers": 0, "bytes": 0, "model_requests": 0, "late_s_max": 0.0,
                       "messages": 0, "wire_bytes": 0}
         self.stop_event = None          # a threading.Event: waits end within 100 ms of it
+
+    def _bind_model_service(self, endpoint: str) -> str:
+        """Bind the model service; an error names --model-bind (and closes both sockets)."""
+        try:
+            self.models.bind(endpoint)
+        except zmq.ZMQError as exc:
+            self.close()
+            raise NetError(f"--model-bind {endpoint}: cannot bind: {exc}") from None
+        return self.models.getsockopt_string(zmq.LAST_ENDPOINT)
 
     def _lookup(self, model_id: str):
         return self.model_bytes if model_id == self.model_id else None
@@ -357,6 +385,8 @@ class Publisher:
     def run(self, source: Source, loop: bool = False, speed: float = 1.0,
             stop: threading.Event | None = None, warmup_s: float = 0.0) -> dict:
         """Send ``source`` in real time (``speed`` times faster); returns the counts sent."""
+        if self.served.stands_for is not None and source.header.model_id == self.served.stands_for:
+            source = named_for(source, self.model_id)
         if source.header.model_id != self.model_id:
             raise NetError(f"the stream is for model {source.header.model_id}, the publisher "
                            f"serves model {self.model_id}")

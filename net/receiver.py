@@ -67,6 +67,7 @@ class Received:
     send_us: int          # publisher clock when its message left
     arrival: float        # receiver's clock (the caller's) when its message arrived
     ready_us: int | None = None   # publisher clock when this frame was ready (default send_us)
+    guessed: bool = False         # decoded from a guess at a lost reference (Decoder conceal=True)
 
 
 class LossModel:
@@ -127,7 +128,7 @@ class Receiver:
                       "waiting_packets": 0, "stale_packets": 0, "decoded_frames": 0, "packets": 0,
                       "headers": 0, "sessions": 0, "model_errors": 0, "model_pending": 0, "unfit_headers": 0,
                       "internal_errors": 0, "simulated_drops": 0, "packet_bytes": 0, "wire_bytes": 0,
-                      "orphan_packets": 0}
+                      "orphan_packets": 0, "guessed_reference_packets": 0}
         self.last_error: str | None = None
 
     def _new_session(self, session: int, version: int) -> None:
@@ -218,7 +219,10 @@ class Receiver:
             why = self.fits(header, model) if self.fits is not None else None
             if why is not None:
                 raise BitstreamError(why)
-            decoder = Decoder(header, model)        # M1..M4: n_c, segments against the model
+            # M1..M4: n_c, segments against the model. Concealing: a long-term packet whose
+            # reference was lost decodes from a guess at it (benchmarks/loss_notes.md: at
+            # 10 % loss 0.29 dB down against 0.85 dB for refusing it); counted below.
+            decoder = Decoder(header, model, conceal=True)
         except BitstreamError as exc:
             self.stats["unfit_headers"] += 1
             self.last_error = f"HEADER: does not fit model {header.model_id}: {exc}"
@@ -264,21 +268,26 @@ class Receiver:
     def _decode(self, packets, session: int, send_us: int, arrival: float) -> list[Received]:
         """The frames of a message's packets, in order; each packet a decoder rejects is
         counted and the next one tried (an intra packet later in the message decodes)."""
-        frames = []
+        frames = []                     # (frame, guessed)
         for packet in packets:
             if self.decoder is None:
                 self.stats["waiting_packets"] += 1
                 continue
             try:
-                frames += self.decoder.decode(packet)
+                decoded = self.decoder.decode(packet)
             except BitstreamError as exc:
                 self.stats["undecodable_packets"] += 1
                 self.last_error = str(exc)
+                continue
+            guessed = self.decoder.last_concealed
+            self.stats["guessed_reference_packets"] += int(guessed)
+            frames += [(f, guessed) for f in decoded]
         if not frames:
             return []
         self.stats["decoded_frames"] += len(frames)
-        newest = max(f.pts for f in frames)
+        newest = max(f.pts for f, _ in frames)
         period_us = 1e6 / float(self.header.rate)
         offset = self.pts_offset
         return [Received(session, FrameParams(offset + f.pts, f.pose, f.c, tuple(f.segments)), send_us,
-                         arrival, send_us - round((newest - f.pts) * period_us)) for f in frames]
+                         arrival, send_us - round((newest - f.pts) * period_us), guessed)
+                for f, guessed in frames]

@@ -49,6 +49,7 @@ from facecast.net.models import (
     ModelFetchError,
     answer_request,
     fetch_model,
+    model_service_bind,
 )
 from facecast.net.sockets import (
     MAX_BROADCAST_FRAME,
@@ -93,8 +94,8 @@ class Relay:
         self.models = configure(self.ctx.socket(zmq.ROUTER), downstream_curve, server=True,
                                 max_frame=MAX_REQUEST_FRAME)
         self.models.setsockopt(zmq.SNDHWM, MODEL_SNDHWM)
-        if model_bind is None and self.endpoint.startswith("tcp://"):
-            model_bind = f"tcp://{endpoint_host(self.endpoint)}:*"
+        if model_bind is None:
+            model_bind = model_service_bind(self.endpoint)     # beside the broadcast (net/models.py)
         self.model_endpoint = bind(self.models, model_bind) if model_bind else None
         self.model_port = int(self.model_endpoint.rsplit(":", 1)[1]) if self.model_endpoint else 0
         self._memory: OrderedDict[str, bytes] = OrderedDict()

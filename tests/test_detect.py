@@ -341,11 +341,17 @@ def test_copy_and_the_corpus_own_video_folder(extra, talker, tmp_path):
     for video in src.iterdir():
         target = out / "video" / video.name
         assert not target.is_symlink() and target.read_bytes() == video.read_bytes()
-    # The corpus's own videos given as input (landmarks redone with another face rank):
-    # each video is its own source and must be kept, not replaced by a link to itself.
+    # The corpus's own videos given as input (landmarks redone, here because --copy
+    # changed): each video is its own source and must be kept, not replaced by a link to
+    # itself.
     before = {p.name: p.read_bytes() for p in (out / "video").iterdir()}
-    summary = write_landmarks_corpus([out / "video"], out, face=2, copy=False, progress=False)
-    assert summary["written"] == 2 and summary["detected"] == 0   # one face in view: none is 2nd
+    summary = write_landmarks_corpus([out / "video"], out, copy=False, progress=False)
+    assert summary["written"] == 2 and summary["detected"] > 0
+    assert {p.name: p.read_bytes() for p in (out / "video").iterdir()} == before
+    # Another face rank, with one face in view: no clip has a face, so nothing is written
+    # and the run is one error naming the videos.
+    with pytest.raises(CorpusError, match="no face found in any frame"):
+        write_landmarks_corpus([out / "video"], out, face=2, copy=False, progress=False)
     assert {p.name: p.read_bytes() for p in (out / "video").iterdir()} == before
     assert not any(p.is_symlink() for p in (out / "video").iterdir())
     (out / "video" / f"{min(before).rsplit('.', 1)[0]}.mp4").write_bytes(b"another")

@@ -164,8 +164,11 @@ def test_receiver_counts_losses_and_recovers_at_the_next_intra_packet(loaded, st
     assert rx.stats["simulated_drops"] > 0
     assert rx.stats["lost_packets"] <= rx.stats["simulated_drops"]   # a loss at the very end is unseen
     assert rx.stats["lost_packets"] >= rx.stats["simulated_drops"] - 2
-    for r in got:                                   # what is decoded is always right
-        np.testing.assert_array_equal(r.frame.vector, expected[r.frame.pts])
+    for r in got:                                   # what is decoded exactly is right
+        if not r.guessed:
+            np.testing.assert_array_equal(r.frame.vector, expected[r.frame.pts])
+    # a long-term packet whose reference was lost is decoded from a guess, flagged
+    assert rx.stats["guessed_reference_packets"] == sum(r.guessed for r in got) > 0
 
 
 def test_receiver_restart_of_the_publisher_is_a_new_session(loaded, stream):
@@ -347,8 +350,9 @@ def test_v2_a_lost_message_counts_every_packet_it_held(loaded, stream):
     got = [r for k, m in enumerate(messages) if k not in dropped for r in rx.handle(m, 0.0)]
     lost = sum(wire.parse_message(messages[k]).envelope.count for k in dropped)
     assert lost > len(dropped) and rx.stats["lost_packets"] == lost
-    for r in got:                                  # what is decoded is always right
-        np.testing.assert_array_equal(r.frame.vector, expected[r.frame.pts])
+    for r in got:                                  # what is decoded exactly is right
+        if not r.guessed:
+            np.testing.assert_array_equal(r.frame.vector, expected[r.frame.pts])
 
 
 def test_v2_counters_wrap_at_2_16_and_stale_messages_are_dropped(loaded, stream):
