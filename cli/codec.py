@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from facecast.cli.args import emit, frame_size, frames_per_packet, interval_seconds, kbit_rate, number_in, positive_int
+from facecast.cli.batch import SCHEDULER_HELP, scheduler_client
 from facecast.model.segments import owns_pixels
 from facecast.errors import ModelError
 from facecast.model.clips import input_params
@@ -285,10 +286,11 @@ def cmd_eval_codec(args) -> int:
         from facecast.cli.track import fitting_for
         fitting = fitting_for(model, args.model, corpus, progress=not args.quiet)
     sample = training_sample(model, corpus, args.training_clips) if args.plan == "training" else None
-    result = eval_codec(model, corpus, args.kbps, held_out=not args.all_clips, clips=args.clips,
-                        plan=args.plan, training_sample=sample, intra_seconds=args.intra,
-                        frames_per_packet=args.frames_per_packet, progress=not args.quiet,
-                        fitting=fitting)
+    with scheduler_client(args.scheduler) as client:
+        result = eval_codec(model, corpus, args.kbps, held_out=not args.all_clips,
+                            clips=args.clips, plan=args.plan, training_sample=sample,
+                            intra_seconds=args.intra, frames_per_packet=args.frames_per_packet,
+                            progress=not args.quiet, fitting=fitting, client=client)
     emit(result, args.json)
     return 0
 
@@ -376,5 +378,7 @@ def add_eval_codec(eval_subparsers) -> None:
     e.add_argument("--training-clips", type=positive_int, default=10,
                    help="training clips for --plan training (default 10)")
     e.add_argument("--track", action="store_true", help="track each clip's video (facecast track) instead of using its landmarks")
+    e.add_argument("--scheduler", default=None, metavar="local[:N]|ADDRESS",
+                   help="each clip a task: " + SCHEDULER_HELP)
     e.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     e.set_defaults(func=cmd_eval_codec)

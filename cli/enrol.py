@@ -5,16 +5,19 @@ from __future__ import annotations
 import time
 
 from facecast.cli.args import emit, fraction, positive_int
+from facecast.cli.batch import SCHEDULER_HELP, scheduler_client
 
 
-def held_out_report(model_path, held_out_root, prefix: str = "", progress: bool = False) -> dict:
+def held_out_report(model_path, held_out_root, prefix: str = "", progress: bool = False,
+                    client=None) -> dict:
     """``facecast eval reconstruct MODEL WORK/held-out``'s PSNRs as enrol's held-out fields:
     each held-out frame projected with its tracked landmarks, rendered back, compared."""
     from facecast.corpus.reader import open_corpus
     from facecast.evaluation.reconstruct import reconstruct
     from facecast.model.modelio import load_model
 
-    result = reconstruct(load_model(model_path), open_corpus(held_out_root), progress=progress)
+    result = reconstruct(load_model(model_path), open_corpus(held_out_root), progress=progress,
+                         client=client)
     return {f"{prefix}held_out_psnr_db": result["psnr_db"],
             f"{prefix}held_out_mouth_psnr_db": result["mouth_psnr_db"],
             f"{prefix}held_out_eyes_psnr_db": result["eyes_psnr_db"],
@@ -27,16 +30,19 @@ def run_enrol(args, detect_clip=None) -> dict:
 
     start = time.perf_counter()
     progress = not args.quiet
-    done = enrol(args.videos, args.output, labels=args.labels, auto=args.auto, work=args.work,
-                 segments=args.segments, compact=args.compact, variance=args.variance,
-                 threshold=args.threshold, auto_frames=args.auto_frames,
-                 detect_clip=detect_clip, progress=progress)
-    result = done.summary()
-    if done.held_out_frames > done.held_out_lost:
-        result.update(held_out_report(done.model, done.held_out, progress=progress))
-        if done.segment_model is not None:
-            result.update(held_out_report(done.segment_model, done.held_out, "segment_", progress))
-    else:                   # the face was lost in every held-out frame: nothing to score
+    with scheduler_client(args.scheduler) as client:
+        done = enrol(args.videos, args.output, labels=args.labels, auto=args.auto, work=args.work,
+                     segments=args.segments, compact=args.compact, variance=args.variance,
+                     threshold=args.threshold, auto_frames=args.auto_frames,
+                     detect_clip=detect_clip, progress=progress, client=client)
+        result = done.summary()
+        if done.held_out_frames > done.held_out_lost:
+            result.update(held_out_report(done.model, done.held_out, progress=progress,
+                                          client=client))
+            if done.segment_model is not None:
+                result.update(held_out_report(done.segment_model, done.held_out, "segment_",
+                                              progress, client))
+    if done.held_out_frames <= done.held_out_lost:     # lost in every held-out frame: nothing to score
         result.update(held_out_psnr_db=None, held_out_mouth_psnr_db=None,
                       held_out_eyes_psnr_db=None, held_out_scored=0)
     result["seconds"] = round(time.perf_counter() - start, 1)
@@ -75,6 +81,9 @@ def add_commands(sub) -> None:
     p.add_argument("--auto-frames", type=positive_int, default=None,
                    help="frames the detector tries with --auto (default 100, "
                         "enrol.pipeline.AUTO_FRAMES)")
+    p.add_argument("--scheduler", default=None, metavar="local[:N]|ADDRESS",
+                   help="track each recording as a task and build out of core on Dask "
+                        "(the textures in --work): " + SCHEDULER_HELP)
     p.add_argument("--json", action="store_true", help="one JSON object")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress")
     p.set_defaults(func=cmd_enrol)

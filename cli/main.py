@@ -10,7 +10,7 @@ from pathlib import Path
 
 from facecast.cli import batch, enrol, label, landmarks, net, perceptual, speech, track
 from facecast.cli.args import emit, fraction, key_value, number_in, positive_int
-from facecast.cli.batch import SCHEDULER_HELP, build_runner, memory_size
+from facecast.cli.batch import SCHEDULER_HELP, build_runner, memory_size, scheduler_client
 from facecast.cli.codec import add_commands, add_eval_codec
 from facecast.cli.segments import add_eval as add_eval_segments
 from facecast.errors import FacecastError, ModelError
@@ -88,7 +88,10 @@ def cmd_eval_reconstruct(args) -> int:
 
     model = load_model(args.model)
     corpus = open_corpus(args.corpus, clips=args.clips)
-    emit(reconstruct(model, corpus, progress=not args.quiet, held_out=args.held_out), args.json)
+    with scheduler_client(args.scheduler) as client:
+        result = reconstruct(model, corpus, progress=not args.quiet, held_out=args.held_out,
+                             client=client)
+    emit(result, args.json)
     return 0
 
 
@@ -197,6 +200,8 @@ def _add_eval(sub) -> None:
     e.add_argument("--json", action="store_true", help="one JSON object")
     e.add_argument("--held-out", action="store_true", help="skip the clips the model was trained on")
     e.add_argument("--clips", type=positive_int, default=None, help="use only the first N clips")
+    e.add_argument("--scheduler", default=None, metavar="local[:N]|ADDRESS",
+                   help="each clip a task: " + SCHEDULER_HELP)
     e.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     e.set_defaults(func=cmd_eval_reconstruct)
     add_eval_codec(esub)

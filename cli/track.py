@@ -3,8 +3,14 @@
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
 
 from facecast.cli.args import emit, fraction, positive_int
+from facecast.cli.batch import SCHEDULER_HELP, scheduler_client
+from facecast.errors import CorpusError
 
 
 def fitting_for(model, model_path, corpus, progress: bool):
@@ -17,10 +23,53 @@ def fitting_for(model, model_path, corpus, progress: bool):
     return FittingModel(model, appearance=appearance)
 
 
+@dataclass(frozen=True)
+class TrackJob:
+    """One video to track into one parameter file."""
+
+    video: Path
+    output: Path
+    threshold: float
+    start: np.ndarray | None = None     # landmarks of its first frame, instead of the detector
+    progress: bool = False
+
+
+def track_one(job: TrackJob, model, fitting) -> dict:
+    """``facecast track`` of one video (here, or as a Dask task): its summary."""
+    from facecast.track.video import track_video
+
+    return track_video(model, fitting, job.video, job.output, threshold=job.threshold,
+                       progress=job.progress, start=job.start)
+
+
+def track_jobs(videos: list[str], output: str, threshold: float,
+               start: np.ndarray | None, progress: bool) -> tuple[list[TrackJob], bool]:
+    """(the jobs, whether OUTPUT is a folder): one video file to the parameter file OUTPUT,
+    as ever; several videos, or a folder of them (a corpus folder's video/), each to
+    OUTPUT/<clip>.npz."""
+    from facecast.corpus.reader import list_videos
+
+    if len(videos) == 1 and not Path(videos[0]).is_dir():
+        return [TrackJob(Path(videos[0]), Path(output), threshold, start, progress)], False
+    if start is not None:
+        raise CorpusError("--start: gives the first frame of one video; it cannot be used "
+                          "with several videos or a folder")
+    found = list_videos(videos)
+    folder = Path(output)
+    if folder.exists() and not folder.is_dir():
+        raise CorpusError(f"--output {folder}: not a folder; with several videos (or a folder) "
+                          "OUTPUT is the folder of their parameter files")
+    folder.mkdir(parents=True, exist_ok=True)
+    # Resolved: a worker of a cluster may run in another folder.
+    return [TrackJob(v.resolve(), (folder / f"{v.stem}.npz").resolve(), threshold)
+            for v in found], True
+
+
 def cmd_track(args) -> int:
+    from facecast.model.engine import in_order
     from facecast.model.modelio import load_model
     from facecast.corpus.reader import open_corpus
-    from facecast.track.video import track_video
+    from facecast.progress import track
 
     model = load_model(args.model)
     corpus = open_corpus(args.corpus) if args.corpus else None
@@ -30,9 +79,19 @@ def cmd_track(args) -> int:
         from facecast.corpus.landmark_import import first_face
 
         start = first_face(args.start)
-    summary = track_video(model, fitting, args.video, args.output, threshold=args.threshold,
-                          progress=not args.quiet, start=start)
-    emit(summary, args.json)
+    with scheduler_client(args.scheduler) as client:
+        jobs, many = track_jobs(args.video, args.output, args.threshold, start,
+                                progress=not args.quiet and client is None)
+        results = in_order(track_one, jobs, (model, fitting), client)
+        if not many:
+            emit(next(results), args.json)
+            return 0
+        clips = {job.video.stem: summary for job, summary in
+                 zip(jobs, track(results, "tracking videos", total=len(jobs),
+                                 enabled=not args.quiet))}
+    emit({"output": str(args.output), "videos": len(clips),
+          "frames": sum(c["frames"] for c in clips.values()),
+          "lost_frames": sum(c["lost_frames"] for c in clips.values()), "clips": clips}, args.json)
     return 0
 
 
@@ -67,8 +126,9 @@ def cmd_eval_track(args) -> int:
     corpus = open_corpus(args.corpus)
     fitting = fitting_for(model, args.model, corpus, not args.quiet)
     chosen = held_out_clips(model, corpus, held_out=not args.all, clips=args.clips)
-    result = evaluate_tracking(model, fitting, chosen, threshold=args.threshold,
-                               progress=not args.quiet)
+    with scheduler_client(args.scheduler) as client:
+        result = evaluate_tracking(model, fitting, chosen, threshold=args.threshold,
+                                   progress=not args.quiet, client=client)
     emit(result, args.json)
     return 0
 
@@ -82,8 +142,11 @@ def add_commands(subparsers) -> None:
     """Add this area's top-level commands to the CLI."""
     p = subparsers.add_parser("track", help="track a face through a video: pose, c, quality per frame")
     p.add_argument("model", help="model file (.fcm)")
-    p.add_argument("video", help="any video PyAV reads")
-    p.add_argument("-o", "--output", required=True, help="parameter file to write (.npz)")
+    p.add_argument("video", nargs="+", metavar="VIDEO|DIR",
+                   help="any video PyAV reads; or several, or a folder of them (a corpus "
+                        "folder's video/), each tracked to OUTPUT/<clip>.npz")
+    p.add_argument("-o", "--output", required=True,
+                   help="parameter file to write (.npz); the folder of them for several videos")
     p.add_argument("--corpus", default=None,
                    help="the model's training corpus, for its fitting appearance "
                         "(checked against its clip hashes; default: MODEL.aam.npz, which build writes)")
@@ -91,6 +154,8 @@ def add_commands(subparsers) -> None:
                    help="landmarks for the first frame instead of the detector: a .npy (corpus "
                         "format), .pts or OpenFace .csv; its first frame with a face is used")
     _threshold(p)
+    p.add_argument("--scheduler", default=None, metavar="local[:N]|ADDRESS",
+                   help="each video a task: " + SCHEDULER_HELP)
     p.add_argument("--json", action="store_true", help="one JSON object")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_track)
@@ -129,5 +194,7 @@ def add_eval(eval_subparsers) -> None:
     e.add_argument("--all", action="store_true",
                    help="include the model's training clips (default: held out only)")
     _threshold(e)
+    e.add_argument("--scheduler", default=None, metavar="local[:N]|ADDRESS",
+                   help="each clip a task: " + SCHEDULER_HELP)
     e.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     e.set_defaults(func=cmd_eval_track)

@@ -7,6 +7,10 @@ lost) are kept in ``WORK/tracked/<clip>.npy`` and listed in ``WORK/tracked/state
 with the labelled model's id and the video's size and time, so a run that stops is
 resumed without tracking a finished recording again; a new labelled model or a
 changed video is tracked afresh.
+
+Each recording still to track is one job (``track_recording``), run here or as a Dask
+task (``model.engine.in_order``); the landmarks come back in recording order, and only
+this process writes the files and the state.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import numpy as np
 from facecast.corpus.reader import iter_video
 from facecast.enrol.enrol_inputs import Recording, save_npy, video_signature
 from facecast.model.combined import Model
+from facecast.model.engine import in_order
 from facecast.track.aam import FittingModel
 from facecast.track.tracker import Tracker
 
@@ -66,32 +71,56 @@ def _resumed(folder: Path, rec: Recording, entry) -> np.ndarray | None:
     return rows.astype(np.float32)
 
 
+@dataclasses.dataclass(frozen=True)
+class RecordingJob:
+    """One recording to track from its first frame: its video, and how."""
+
+    video: Path
+    threshold: float
+    start: np.ndarray | None = None      # its first frame's landmarks, where they are known
+
+
+def track_recording(job: RecordingJob, model: Model, fitting: FittingModel,
+                    on_frame=None) -> np.ndarray:
+    """The tracked landmarks (frames, 68, 2) float32 of one recording, NaN rows where lost.
+    ``on_frame`` is called after each frame (a progress bar, in one process)."""
+    tracker = Tracker(model, fitting, threshold=job.threshold, start=job.start)
+    lost = np.full((model.n_landmarks, 2), np.nan, np.float32)
+    out = []
+    for image in iter_video(job.video):
+        result = tracker.track(image)
+        out.append(lost if result.lost else result.landmarks.astype(np.float32))
+        if on_frame is not None:
+            on_frame()
+    return np.stack(out)
+
+
 def track_recordings(model: Model, fitting: FittingModel, recordings: list[Recording],
                      folder: Path, starts: dict[str, np.ndarray], threshold: float,
-                     progress: bool = True):
+                     progress: bool = True, client=None):
     """Yield a TrackedRecording per recording, in order; each finished one is kept in ``folder``.
 
-    ``starts`` maps a clip to the landmarks of its first frame, where they are known."""
+    ``starts`` maps a clip to the landmarks of its first frame, where they are known.
+    ``client``: a ``distributed.Client`` to track the recordings on, one task each."""
     folder.mkdir(parents=True, exist_ok=True)
     key = {"labelled_model_id": model.model_id, "threshold": threshold}
     done = _read_state(folder / STATE_FILE, key)
+    earlier = {rec.name: _resumed(folder, rec, done.get(rec.name)) for rec in recordings}
+    todo = [rec for rec in recordings if earlier[rec.name] is None]
     bar = Progress("tracking every frame", total=sum(r.frames for r in recordings), enabled=progress)
+    # One process moves the bar frame by frame; a cluster's tasks, recording by recording.
+    on_frame = bar.update if client is None else None
+    jobs = [RecordingJob(rec.video, threshold, starts.get(rec.name)) for rec in todo]
+    tracked = in_order(track_recording, jobs, (model, fitting, on_frame), client)
     for rec in recordings:
-        rows = _resumed(folder, rec, done.get(rec.name))
+        rows = earlier[rec.name]
         resumed = rows is not None
         if rows is None:
-            tracker = Tracker(model, fitting, threshold=threshold, start=starts.get(rec.name))
-            lost = np.full((model.n_landmarks, 2), np.nan, np.float32)
-            out = []
-            for image in iter_video(rec.video):
-                result = tracker.track(image)
-                out.append(lost if result.lost else result.landmarks.astype(np.float32))
-                bar.update()
-            rows = np.stack(out)
+            rows = next(tracked)
             save_npy(folder / f"{rec.name}.npy", rows)
             done[rec.name] = dict(video_signature(rec.video), frames=len(rows))
             write_text(folder / STATE_FILE, json.dumps({"key": key, "clips": done}, indent=1) + "\n")
-        else:
+        if resumed or client is not None:
             bar.update(len(rows))
         # The frames decoded are the recording's frames, whatever its container declared.
         actual = dataclasses.replace(rec, frames=len(rows), train=min(rec.train, len(rows)))

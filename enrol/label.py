@@ -98,7 +98,8 @@ _Refused, _show = Refused, show          # the names this module's routes use
 
 
 def check_points(value, width: int, height: int) -> np.ndarray:
-    """``value`` as (68, 2) floats: 68 pairs of finite numbers, none far outside the picture."""
+    """``value`` as (68, 2) floats: 68 pairs of finite numbers, none far outside the picture,
+    each rounded to 3 decimals."""
     if not isinstance(value, list) or len(value) != N_POINTS:
         raise _Refused(400, f"points: expected a list of {N_POINTS} [x, y] pairs, got "
                             f"{_show(value) if not isinstance(value, list) else f'{len(value)} items'}",
@@ -116,7 +117,10 @@ def check_points(value, width: int, height: int) -> np.ndarray:
             if not lo[j] <= v <= hi[j]:
                 raise _Refused(400, f"points[{i}][{j}]: {v:g} lies too far outside the "
                                     f"{width}x{height} picture", "points")
-            out[i, j] = float(v)
+            # Snapped to 1/1000 px, what the .pts files keep: the points the page's model
+            # uses are then the labels saved, and a model rebuilt from them is the same
+            # model, id and all (tests/test_label_page.py).
+            out[i, j] = round(float(v), 3)
     return out
 
 

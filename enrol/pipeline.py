@@ -18,6 +18,10 @@ The steps, each reusing the function that does it elsewhere:
    it), and optionally a segment model (``OUTPUT`` with ``.mam`` before its suffix)
    and the codec model (``.codec``, ``model.compact``).
 
+With a Dask client (``--scheduler``) step 4 tracks each recording as a task and step 6's
+builds run out of core on the cluster (``model.engine.DaskRunner``, their scratch textures in
+``WORK``); the labelled model of step 3 is small and is built here.
+
 The held-out frames are measured by ``facecast eval reconstruct OUTPUT WORK/held-out``
 (the CLI runs it): each is projected with its tracked landmarks, rendered back and
 compared with the video.
@@ -258,17 +262,27 @@ def _check_tracked(tracked: list[TrackedRecording]) -> None:
                           f"(at least {MIN_LABELLED} needed)")
 
 
+def _build_runner(client):
+    """The out-of-core build's runner on ``client``; None (this process) without one."""
+    if client is None:
+        return None
+    from facecast.model.engine import DaskRunner
+
+    return DaskRunner(client)
+
+
 def enrol(inputs, output, labels=None, auto: bool = False, work=None, segments: str | None = None,
           compact: bool = False, variance: float = 0.95, threshold: float = DEFAULT_THRESHOLD,
           auto_frames: int | None = None, min_confidence: float = AUTO_MIN_CONFIDENCE,
-          detect_clip=None, progress: bool = True) -> Enrolment:
+          detect_clip=None, progress: bool = True, client=None) -> Enrolment:
     """Enrol a talker from ``inputs`` (videos and folders of them) into the model ``output``.
 
     ``labels``: a labels folder (or its labelled.txt), or ``auto``: the detector
     (``detect_clip``, default ``facecast.enrol.detect.detect_clip``). ``work``: the
     working folder (default ``output`` with suffix ``.work``), kept for resuming and
     for inspection. ``segments``: also build this segment model (``"mam"``).
-    ``compact``: also write the codec model of the full model.
+    ``compact``: also write the codec model of the full model. ``client``: a
+    ``distributed.Client`` for the tracking and the full builds (see the module's docstring).
     """
     if (labels is None) == (not auto):
         raise ModelError("enrol: give either labels (a labels folder) or auto (the detector)")
@@ -309,14 +323,17 @@ def enrol(inputs, output, labels=None, auto: bool = False, work=None, segments: 
     _say(progress, "tracking every frame with it")
     starts = {clip: points for (clip, i), points in used.items() if i == 0}
     tracked = list(track_recordings(small, fitting, recordings, work / "tracked", starts,
-                                    threshold, progress))
+                                    threshold, progress, client))
     _check_tracked(tracked)
     train_root, held_root = write_split_corpora(work, tracked)
     lap("track")
 
     _say(progress, "the full model of the tracked training frames")
     train_corpus = open_corpus(train_root)
-    full, report = build_model(train_corpus, variance=variance, progress=progress)
+    # On a cluster the textures go to WORK, which the workers share; here, where they did.
+    runner, scratch = _build_runner(client), work if client is not None else None
+    full, report = build_model(train_corpus, variance=variance, progress=progress,
+                               runner=runner, scratch=scratch)
     full = replace(full, model_id=save_model(full, output))
     store_fitting_appearance(full, output, train_corpus, progress=progress)
     lap("build")
@@ -325,7 +342,8 @@ def enrol(inputs, output, labels=None, auto: bool = False, work=None, segments: 
     if segments is not None and segments != "whole":
         _say(progress, f"the {segments} segment model")
         segment_path = beside(output, segments)
-        seg_model, _ = build_model(train_corpus, variance=variance, segments=segments, progress=progress)
+        seg_model, _ = build_model(train_corpus, variance=variance, segments=segments,
+                                   progress=progress, runner=runner, scratch=scratch)
         save_model(seg_model, segment_path)
         lap("segments")
     if compact:

@@ -9,12 +9,17 @@ face-region errors against the original frames exactly as ``facecast eval
 reconstruct`` does (facecast.model.regions: the frame's own landmarks' hull shrunk by
 3 px). The rendered face is composited onto the original frame, as in ``eval
 reconstruct``, so both PSNRs measure the face alone and compare with it.
+
+Each clip is one job (``codec_clip``), run here or as a Dask task
+(``model.engine.in_order``); the clips' sums, frame by frame where they are floats
+summed over frames, are added in clip order, so the figures are the same either way.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -24,12 +29,14 @@ from facecast.model.combined import Model, render
 from facecast.codec.ratecontrol import (distortion_weights, fit_rho_codes, plan_stream, plan_two_pass, rd_bound, window_bytes)
 from facecast.params import Sequence
 from facecast.codec.quantise import RHO
-from facecast.corpus.reader import Corpus
+from facecast.corpus.reader import Clip, Corpus
 from facecast.errors import CorpusError
+from facecast.evaluation.reconstruct import FrameSharpness
+from facecast.model.engine import FrameErrors, in_order
 from facecast.model.segments import render_with_segments, sequence_with_segments
 from facecast.model.regions import ErrorPool, finite_or_none
 from facecast.corpus.reader import held_out_corpus
-from facecast.evaluation.sharpness import Sharpness, add_sharpness
+from facecast.evaluation.sharpness import Sharpness
 from facecast.progress import track
 from facecast.model.clips import ClipParams, clip_params
 from facecast.track.video import tracked_clip_params
@@ -75,12 +82,66 @@ class _CodecTally:
     innovation_bits: float = 0.0
     fps: float = 25.0                   # the last clip's frame rate
 
+    def add(self, clip: "ClipCodec") -> None:
+        """One clip's figures, added after those of the clips before it."""
+        clip.coded.add_to(self.coded)
+        clip.plain.add_to(self.plain)
+        clip.sharp.add_to(self.sharp)
+        self.fps = clip.fps
+        self.enc_seconds += clip.enc_seconds
+        self.dec_seconds += clip.dec_seconds
+        self.worst_second = max(self.worst_second, clip.worst_second)
+        self.dropped += clip.dropped
+        self.bound_bits += clip.bound_bits
+        self.innovation_bits += clip.innovation_bits
+        self.sse += clip.sse
+        self.total_bytes += clip.bytes
+        self.header_bytes += clip.header_bytes
+        self.periods += clip.periods
+        self.frames += clip.frames
+        self.n_clips += 1
+        self.n_c.append(clip.n_c)
+
+
+@dataclass
+class ClipCodec:
+    """What one clip adds to ``eval codec``'s figures (``_CodecTally.add``)."""
+
+    fps: float                          # the clip's frame rate, as its stream header gives it
+    coded: FrameErrors = field(default_factory=FrameErrors)
+    plain: FrameErrors = field(default_factory=FrameErrors)
+    sharp: FrameSharpness = field(default_factory=FrameSharpness)
+    bytes: int = 0
+    header_bytes: int = 0
+    periods: int = 0
+    frames: int = 0
+    dropped: int = 0
+    worst_second: float = 0.0
+    n_c: int = 0
+    enc_seconds: float = 0.0
+    dec_seconds: float = 0.0
+    sse: float = 0.0
+    bound_bits: float = 0.0
+    innovation_bits: float = 0.0
+
+
+@dataclass(frozen=True)
+class CodecJob:
+    """One clip to encode, decode and measure: where it is and how (paths and numbers)."""
+
+    root: Path
+    clip: Clip
+    kbps: float
+    intra_seconds: float
+    frames_per_packet: int | None
+    render_frames: bool
+
 
 def eval_codec(model: Model, corpus: Corpus, kbps: float, held_out: bool = True,
                clips: int | None = None, plan: str = "two-pass",
                training_sample: list[Sequence] | None = None, intra_seconds: float = 0.5,
                frames_per_packet: int | None = None, render_frames: bool = True,
-               progress: bool = False, fitting=None) -> dict:
+               progress: bool = False, fitting=None, client=None) -> dict:
     """Encode every clip at ``kbps``, decode, and measure (the figures of ``facecast eval codec``).
 
     plan : "two-pass" plans each clip from itself and fits every second into the
@@ -88,6 +149,7 @@ def eval_codec(model: Model, corpus: Corpus, kbps: float, held_out: bool = True,
         training clips) for every clip and relies on the live limiter.
     fitting : a tracker's fitting model (facecast.track): the parameters come from
         tracking the video instead of from the corpus landmarks (``--track``).
+    client : a ``distributed.Client`` to run the clips on, one task each (default: here).
     """
     corpus = held_out_corpus(model, corpus, clips) if held_out else \
         Corpus(corpus.root, corpus.clips[:clips])
@@ -99,21 +161,38 @@ def eval_codec(model: Model, corpus: Corpus, kbps: float, held_out: bool = True,
             raise ValueError("plan 'training' needs a training_sample")
         shared = plan_stream(model, kbps, training_sample[0].rate, sample=training_sample, intra_seconds=intra_seconds,
                              frames_per_packet=frames_per_packet)
-    weights = distortion_weights(model)
     tally = _CodecTally()
     if model.segments and not render_frames:
         raise ValueError("a multi-segment model needs the frames (render_frames) for its segment weights")
-    params = clip_params(model, corpus, keep_images=render_frames) if fitting is None else \
-        tracked_clip_params(model, corpus, fitting, keep_images=render_frames)
-    for item in track(params, f"codec at {kbps:g} kbit/s", total=len(corpus.clips), enabled=progress):
-        seq, plain_segments, settings, schedule = _clip_plan(model, kbps, item, shared,
-                                                             intra_seconds, frames_per_packet)
-        tally.fps = float(settings.header.rate)
-        _code_and_measure(model, item, seq, plain_segments, settings, schedule, weights,
-                          render_frames, tally)
+    jobs = [CodecJob(corpus.root, clip, kbps, intra_seconds, frames_per_packet, render_frames)
+            for clip in corpus.clips]
+    results = in_order(codec_clip, jobs, (model, distortion_weights(model), shared, fitting),
+                       client)
+    for clip in track(results, f"codec at {kbps:g} kbit/s", total=len(jobs), enabled=progress):
+        if clip is not None:
+            tally.add(clip)
     if tally.frames == 0:
         raise CorpusError(f"{corpus.root}: no frame with landmarks to encode")
     return _codec_figures(model, kbps, plan, tally, render_frames, fitting)
+
+
+def codec_clip(job: CodecJob, model: Model, weights: np.ndarray, shared,
+               fitting) -> ClipCodec | None:
+    """One clip's figures: its parameters (projected, or tracked with ``fitting``), planned
+    (or under the ``shared`` plan), coded, decoded and measured, its parameter errors
+    weighted by ``weights``; None if it has no frame with landmarks."""
+    one = Corpus(job.root, (job.clip,))
+    params = clip_params(model, one, keep_images=job.render_frames) if fitting is None else \
+        tracked_clip_params(model, one, fitting, keep_images=job.render_frames)
+    item = next(iter(params), None)
+    if item is None:
+        return None
+    seq, plain_segments, settings, schedule = _clip_plan(model, job.kbps, item, shared,
+                                                         job.intra_seconds, job.frames_per_packet)
+    clip = ClipCodec(fps=float(settings.header.rate))
+    _code_and_measure(model, item, seq, plain_segments, settings, schedule, weights,
+                      job.render_frames, clip)
+    return clip
 
 
 def _clip_plan(model: Model, kbps: float, item: ClipParams, shared, intra_seconds: float,
@@ -140,55 +219,54 @@ def _clip_plan(model: Model, kbps: float, item: ClipParams, shared, intra_second
 
 def _code_and_measure(model: Model, item: ClipParams, seq: Sequence, plain_segments, settings,
                       schedule, weights: np.ndarray, render_frames: bool,
-                      tally: _CodecTally) -> None:
-    """Encode and decode one clip (timed), and add its rate and errors to ``tally``."""
+                      clip: ClipCodec) -> None:
+    """Encode and decode one clip (timed), and keep its rate and errors in ``clip``."""
     start = time.perf_counter()
     encoder, packets = encode_all(settings, seq.frames(), schedule)
-    tally.enc_seconds += time.perf_counter() - start
+    clip.enc_seconds += time.perf_counter() - start
     data = stream_bytes(settings.header, packets)          # what a stream file holds
     header, packet_bytes = split_stream(data)
     decoder = Decoder(header, model)
     start = time.perf_counter()
     decoded = {f.pts: f for p in packet_bytes for f in decoder.decode(p)}
-    tally.dec_seconds += time.perf_counter() - start
-    seconds = window_bytes(encoder.header_bytes, packets, tally.fps, encoder.header_time)
-    tally.worst_second = max([tally.worst_second] + [8 * b / 1000 for b in seconds])
+    clip.dec_seconds += time.perf_counter() - start
+    seconds = window_bytes(encoder.header_bytes, packets, clip.fps, encoder.header_time)
+    clip.worst_second = max([clip.worst_second] + [8 * b / 1000 for b in seconds])
     n = len(seq.pose)
     clip_sse = _frame_errors(model, item, seq, plain_segments, decoded, weights, render_frames,
-                             tally)
+                             clip)
     memoryless, first_order = rd_bounds(model, seq, clip_sse / n)
-    tally.bound_bits += memoryless * n
-    tally.innovation_bits += first_order * n
-    tally.sse += clip_sse
-    tally.total_bytes += len(data)
-    tally.header_bytes += encoder.header_bytes
-    tally.periods += seq.n_periods
-    tally.frames += n
-    tally.n_clips += 1
-    tally.n_c.append(settings.header.n_c)
+    clip.bound_bits = memoryless * n
+    clip.innovation_bits = first_order * n
+    clip.sse = clip_sse
+    clip.bytes = len(data)
+    clip.header_bytes = encoder.header_bytes
+    clip.periods = seq.n_periods
+    clip.frames = n
+    clip.n_c = settings.header.n_c
 
 
 def _frame_errors(model: Model, item: ClipParams, seq: Sequence, plain_segments, decoded: dict,
-                  weights: np.ndarray, render_frames: bool, tally: _CodecTally) -> float:
+                  weights: np.ndarray, render_frames: bool, clip: ClipCodec) -> float:
     """The clip's weighted parameter error (sum over frames); its dropped frames, and with
-    ``render_frames`` its pixel errors and sharpness, added to ``tally``."""
+    ``render_frames`` its pixel errors and sharpness, kept in ``clip``."""
     x = np.concatenate([seq.pose, seq.c], axis=1)
     clip_sse, last = 0.0, None
     for i, frame in enumerate(seq.frames()):
         f = decoded.get(frame.pts, last)          # a dropped frame shows the last one decoded
-        tally.dropped += frame.pts not in decoded
+        clip.dropped += frame.pts not in decoded
         last = f
         if f is not None:
             xq = np.concatenate([f.pose, f.c, np.zeros(model.t_combined - len(f.c))])
             clip_sse += float((weights * (x[i] - xq) ** 2).sum())
         if render_frames:
             image, lm = item.images[i], item.landmarks[i]
-            tally.plain.add(image, _rebuild(model, seq.pose[i], seq.c[i],
-                                            plain_segments[i] if plain_segments else None, image), lm)
+            clip.plain.add(image, _rebuild(model, seq.pose[i], seq.c[i],
+                                           plain_segments[i] if plain_segments else None, image), lm)
             if f is not None:
                 out = _rebuild(model, f.pose, f.c, f.segments, image)
-                tally.coded.add(image, out, lm)
-                add_sharpness(tally.sharp, model, image, lm, {"coded": out})
+                clip.coded.add(image, out, lm)
+                clip.sharp.add(model, image, lm, {"coded": out})
     return clip_sse
 
 

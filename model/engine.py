@@ -12,6 +12,13 @@ the per-clip texture sampling, one task per clip, and each PCA pass, one task pe
 block whose sums are added by ``dask.array``'s ``sum(split_every=2)``, the tree that
 ``outofcore.tree_sum`` follows in one process, so both give the same model.
 
+``in_order`` is the one way the per-clip commands (``track``, ``enrol``'s tracking, ``eval
+reconstruct|track|codec``) run their clips: each clip's work is a function of a job (a
+frozen dataclass of paths and numbers) and of objects every clip shares (the model, the
+tracker's fitting constants), called here one clip after another, or submitted as one
+Dask task per clip with the shared objects scattered once to every worker. Either way the
+results come back in clip order, so the caller pools them exactly as one process does.
+
 Nothing here imports dask until it is called: the decoder, the base commands and a
 build in one process never load it.
 
@@ -104,6 +111,57 @@ def dask_runner(spec: str, worker_memory: int | None = None):
     """A ``DaskRunner`` on ``spec`` (``connect``), for ``build_model(runner=...)``."""
     with connect(spec, worker_memory) as client:
         yield DaskRunner(client)
+
+
+def in_order(work, jobs, shared: tuple = (), client=None, retries: int = RETRIES):
+    """Yield ``work(job, *shared)`` for each of ``jobs``, in the order of ``jobs``.
+
+    Without ``client``: called here, one job after another (the one-process path, nothing
+    of Dask loaded). With a ``distributed.Client``: one task per job, retried by Dask
+    ``retries`` times if its worker dies; ``shared`` (the model...) is sent once to each
+    worker instead of once per task. A job's own error is raised here, as in one process,
+    and the tasks not yet gathered are cancelled."""
+    if client is None:
+        for job in jobs:
+            yield work(job, *shared)
+        return
+    # hash=False: tokenising a model's arrays to name them costs more than sending them.
+    held = [client.scatter(obj, broadcast=True, hash=False) for obj in shared]
+    pending = [client.submit(work, job, *held, retries=retries, pure=False) for job in jobs]
+    try:
+        while pending:
+            future = pending.pop(0)
+            result = future.result()
+            future.release()        # the worker may drop the result now
+            yield result
+    finally:
+        if pending:                 # an error, or the caller stopped: no work for nothing
+            client.cancel(pending)
+
+
+class FrameErrors:
+    """One clip's additions to an ``ErrorPool``, frame by frame, for a clip run as a task.
+
+    Floating-point addition is not associative: a clip's subtotal added to the pool of
+    all clips need not give the bits of one process adding frame after frame. So a clip
+    keeps each frame's sums (a fresh pool's, exact: 0.0 + x is x) and ``add_to`` adds them
+    to the pool of all clips in the order one process does."""
+
+    def __init__(self):
+        self.rows: list[tuple[dict, dict]] = []      # (sse, count) by region, per frame
+
+    def add(self, original, rebuilt, landmarks) -> None:
+        from facecast.model.regions import ErrorPool
+
+        one = ErrorPool()
+        one.add(original, rebuilt, landmarks)
+        self.rows.append((one.sse, one.count))
+
+    def add_to(self, pool) -> None:
+        for sse, count in self.rows:
+            for region in sse:
+                pool.sse[region] += sse[region]
+                pool.count[region] += count[region]
 
 
 def worker_count(client) -> int:

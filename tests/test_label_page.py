@@ -292,7 +292,7 @@ def test_scripted_labeller_on_grid(tmp_path):
 # at 0.0155-0.031, median 0.0204 (the template 0.042); 14 of the 15 within 0.03, frame 8
 # at 0.031. So the bound asserted is the measured worst plus a margin, and the median is
 # held under the issue's 0.03 with its own margin.
-GRID_CLIPS, GRID_FRAMES, GRID_NOISE = 6, 20, 1.0
+GRID_CLIPS, GRID_FRAMES, GRID_NOISE = 6, 12, 1.0
 CURVE_BOUND = 0.035          # every frame from the sixth (measured worst 0.031)
 CURVE_MEDIAN_BOUND = 0.025   # their median (measured 0.0204)
 
@@ -362,19 +362,19 @@ def rebuild_comparison(placed: dict, labels_folder: Path, corpus, work: Path) ->
 
 @pytest.mark.corpus
 @pytest.mark.skipif(not (GRID_ROOT / "video").is_dir(), reason="needs ../shared/data/grid-s1")
-def test_twenty_grid_frames_predicted_within_003_and_the_labels_rebuild_the_model(tmp_path):
-    """The scripted labeller labels 20 frames of 6 GRID clips (corpus landmarks + 1 px), the
-    page reloaded in the middle of frames 2 and 11: from the sixth frame on, every frame's
-    predicted points, before any correction, are within CURVE_BOUND nme of the truth, their
-    median within CURVE_MEDIAN_BOUND, and each is nearer than the template.
+def test_grid_frames_predicted_within_003_and_the_labels_rebuild_the_model(tmp_path):
+    """The scripted labeller labels 12 frames of 6 GRID clips (corpus landmarks + 1 px; the
+    issue's 20-frame curve is ``python benchmarks/bench_label.py --browser``, which runs the
+    same session), the page reloaded in the middle of frames 2 and 8: from the sixth frame
+    on, every frame's predicted points, before any correction, are within CURVE_BOUND nme of
+    the truth, their median within CURVE_MEDIAN_BOUND, and each is nearer than the template.
 
-    Then the labels folder, read back, rebuilds the model of the points placed: the .pts
-    files keep 3 decimals and the page sends points as dragged (any float), so the two
-    differ by up to 0.0005 px and their model ids differ; every array agrees within what
-    that moves (shapes 1e-3 px, the same t, PSNR on a clip within 0.01 dB). And the round
-    trip is exact at 1/1000 px: the placed points rounded to 3 decimals read back
-    bit-identical and rebuild the very same model id, so a page that snapped its points to
-    1/1000 px would rebuild the saved model exactly."""
+    Then the labels folder, read back, rebuilds the model of the points placed: the labeller
+    drags to any float and the server snaps each point to 1/1000 px (what the .pts files
+    keep), so the targets and the labels differ by up to 0.0005 px and their model ids differ;
+    every array agrees within what that moves (shapes 1e-3 px, the same t, PSNR on a clip
+    within 0.01 dB). And the points as the server took them (the targets rounded to 3
+    decimals) read back bit-identical and rebuild the very same model id."""
     corpus = open_corpus(GRID_ROOT, clips=GRID_CLIPS)
     truth = {c.name: read_landmarks(c).astype(np.float64) for c in corpus.clips}
     folder = tmp_path / "labels"
@@ -387,7 +387,7 @@ def test_twenty_grid_frames_predicted_within_003_and_the_labels_rebuild_the_mode
 
     placed, _, curve = _scripted_session(factory, lambda clip, frame: truth[clip][frame],
                                          GRID_NOISE, 5, tmp_path, nothing, total=GRID_FRAMES,
-                                         reload_at=(1, 10))
+                                         reload_at=(1, 7))
     assert len(placed) == GRID_FRAMES
     assert [r["frame"] for r in curve] == list(range(6, GRID_FRAMES + 1))
     worst = max(curve, key=lambda r: r["predicted"])

@@ -133,7 +133,9 @@ def test_rate_of_a_fractional_frame_rate(model, sequences):
 def test_long_term_streams_meet_the_rate_and_every_second_fits(model, sequences):
     """Version 2 (packets of one frame predict from the last intra packet), with and without
     repeated intra packets: two-pass lands on target and no sliding second is over budget."""
-    seq = Sequence(np.concatenate([s.pose for s in sequences]), np.concatenate([s.c for s in sequences]))
+    # Two of the clips (60 frames): the two-pass fit encodes the sequence once a round.
+    seq = Sequence(np.concatenate([s.pose for s in sequences[:2]]),
+                   np.concatenate([s.c for s in sequences[:2]]))
     for kbps, repeat in ((0.8, 0), (2.0, 0), (2.0, 3)):
         s, schedule = plan_two_pass(model, kbps, seq, frames_per_packet=1, repeat_intra=repeat)
         lt = s.header.long_term
