@@ -74,7 +74,7 @@ import zmq
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import OUT
-from facecast.codec.bitstream import SegmentCoding, StreamHeader
+from facecast.codec.bitstream import SegmentCoding, StreamHeader, uleb128
 from facecast.net import wire
 from facecast.net.batch import RECEIVER_INFO_KEYS
 from facecast.net.loopback import ModelService, encode, moving_params
@@ -409,13 +409,6 @@ def _session_messages(rng: random.Random, streams: list[Stream]) -> list[list[by
 # ---------------------------------------------------------------- version 2's mutations
 
 
-def _uleb(value: int) -> bytes:
-    out = bytearray()
-    while True:
-        byte, value = value & 0x7F, value >> 7
-        out.append(byte | (0x80 if value else 0))
-        if not value:
-            return bytes(out)
 
 
 def _hostile_v2_field(rng: random.Random, frame: bytes) -> bytes:
@@ -436,7 +429,7 @@ def _hostile_v2_field(rng: random.Random, frame: bytes) -> bytes:
     elif len(e) > 6:                                        # a LEB128 number after the fixed part
         at = rng.randrange(6, min(len(e), 12))
         junk = rng.choice([b"\x80" * rng.choice([3, 6, 7, 20]), b"\x00", b"\xff\xff\x7f", b"\xff\xff\x03",
-                           _uleb(rng.choice([0, 1 << 40, (1 << 40) - 1, 65535, 65536, 2 ** 63]))])
+                           uleb128(rng.choice([0, 1 << 40, (1 << 40) - 1, 65535, 65536, 2 ** 63]))])
         e[at:at + rng.randrange(0, 3)] = junk
     else:
         e += rng.randbytes(rng.randrange(1, 8))

@@ -726,7 +726,9 @@ class Decoder:
 # ---------------------------------------------------------------- the stream file
 
 
-def _uvarint(n: int) -> bytes:
+def uleb128(n: int) -> bytes:
+    """Unsigned LEB128, shortest form: 7 bits a byte, least significant group first, bit 7
+    set on every byte but the last (the stream file's lengths; spec/wire.md's too)."""
     out = bytearray()
     while True:
         byte, n = n & 0x7F, n >> 7
@@ -742,7 +744,7 @@ def stream_bytes(header: StreamHeader, packets) -> bytes:
         data = bytes(p)
         if not 1 <= len(data) <= MAX_PACKET_BYTES:
             raise BitstreamError(f"packet: {len(data)} bytes; a stream file holds 1..{MAX_PACKET_BYTES}")
-        out += _uvarint(len(data)) + data
+        out += uleb128(len(data)) + data
     return bytes(out)
 
 

@@ -103,18 +103,7 @@ class RangeEncoder:
 
     def bypass(self, bit: int) -> None:
         """Code ``bit`` at probability one half, no adaptation."""
-        bound = (self.range >> PROB_BITS) * PROB_HALF
-        if bit:
-            self.low += bound
-            self.range -= bound
-            if self.low > MASK32:
-                self._carry()
-        else:
-            self.range = bound
-        while self.range < TOP:
-            self.out.append(self.low >> 24)
-            self.low = (self.low << 8) & MASK32
-            self.range <<= 8
+        self.fixed(bit, PROB_HALF)
 
     def fixed(self, bit: int, p: int) -> None:
         """Code ``bit`` at the constant probability ``p`` (P(0) in units of 2**-16): no context."""
@@ -208,17 +197,8 @@ class RangeDecoder:
         return bit
 
     def bypass(self) -> int:
-        bound = (self.range >> PROB_BITS) * PROB_HALF
-        if self.code < bound:
-            self.range = bound
-            bit = 0
-        else:
-            self.code -= bound
-            self.range -= bound
-            bit = 1
-        while self.range < TOP:
-            self._shift()
-        return bit
+        """A decision at probability one half."""
+        return self.fixed(PROB_HALF)
 
     def fixed(self, p: int) -> int:
         """A decision at the constant probability ``p``: no context read or adapted."""

@@ -37,7 +37,7 @@ import time
 from dataclasses import dataclass, field
 
 import msgpack
-from facecast.codec.bitstream import HEADER_MAX_BYTES, HEADER_MIN_BYTES
+from facecast.codec.bitstream import HEADER_MAX_BYTES, HEADER_MIN_BYTES, uleb128
 
 from facecast.errors import FacecastError
 
@@ -267,16 +267,6 @@ def _parse_v1(frames: list[bytes]) -> Message:
 
 # ---------------------------------------------------------------- version 2: building
 
-def _uleb(value: int) -> bytes:
-    """Unsigned LEB128, shortest form: 7 bits a byte, least significant first."""
-    out = bytearray()
-    while True:
-        byte, value = value & 0x7F, value >> 7
-        out.append(byte | (0x80 if value else 0))
-        if not value:
-            return bytes(out)
-
-
 def packet_message(counter: int, send_ms: int, packets, pts_offset: int | None = None) -> list[bytes]:
     """A version-2 PACKET message: ``packets`` (1..16 bitstream packets, in order) with the
     first one's ``counter`` and the send time ``send_ms`` (both sent mod 2**16); the pts
@@ -294,9 +284,9 @@ def packet_message(counter: int, send_ms: int, packets, pts_offset: int | None =
         if not 0 <= pts_offset <= MAX_PTS_OFFSET:
             raise WireError(f"envelope pts_offset: {pts_offset} is outside 0..2**40-1")
         flags |= _FLAG_OFFSET
-        tail = _uleb(pts_offset)
+        tail = uleb128(pts_offset)
     head = struct.pack("<BBHH", MAGIC2, (PACKET << 6) | flags, counter % COUNTER_MOD, send_ms % COUNTER_MOD)
-    lengths = b"".join(_uleb(len(p)) for p in packets[:-1])
+    lengths = b"".join(uleb128(len(p)) for p in packets[:-1])
     return [head + tail + lengths + b"".join(packets)]
 
 
@@ -312,7 +302,7 @@ def header_message(session: int, stream_header: bytes, info: dict | None = None,
     out = struct.pack("<BBI", MAGIC2, (HEADER << 6) | flags, session & 0xFFFFFFFF)
     if counter is not None:
         out += struct.pack("<H", counter % COUNTER_MOD)
-    out += _uleb(len(stream_header)) + stream_header
+    out += uleb128(len(stream_header)) + stream_header
     if info is not None:
         out += encode_info(info)
     return [out]
@@ -331,7 +321,7 @@ def unwrap_ms(ms16: int, now_ms: int) -> int:
     return now_ms + (step - COUNTER_MOD if step >= COUNTER_MOD // 2 else step)
 
 
-def _read_uleb(data: bytes, pos: int, max_bytes: int, name: str) -> tuple[int, int]:
+def _readuleb128(data: bytes, pos: int, max_bytes: int, name: str) -> tuple[int, int]:
     """(value, position after it) of the LEB128 number at ``pos``, at most ``max_bytes`` long."""
     value = 0
     for k in range(max_bytes):
@@ -353,12 +343,12 @@ def _parse_v2_packet(data: bytes, flags: int, now_ms: int) -> Message:
     counter, ms16 = struct.unpack_from("<HH", data, 2)
     pos, pts_offset = 6, None
     if flags & _FLAG_OFFSET:
-        pts_offset, pos = _read_uleb(data, pos, _MAX_OFFSET_BYTES, "envelope pts_offset")
+        pts_offset, pos = _readuleb128(data, pos, _MAX_OFFSET_BYTES, "envelope pts_offset")
         if pts_offset > MAX_PTS_OFFSET:
             raise WireError(f"envelope pts_offset: {pts_offset} is outside 0..2**40-1")
     lengths = []
     for _ in range(count - 1):
-        n, pos = _read_uleb(data, pos, _MAX_LENGTH_BYTES, "PACKET length")
+        n, pos = _readuleb128(data, pos, _MAX_LENGTH_BYTES, "PACKET length")
         if not 1 <= n <= MAX_PACKET_BYTES:
             raise WireError(f"PACKET length: {n}, must be 1..{MAX_PACKET_BYTES}")
         lengths.append(n)
@@ -388,7 +378,7 @@ def _parse_v2_header(data: bytes, flags: int) -> Message:
             raise WireError(f"HEADER: {len(data)} bytes, too short for its counter")
         (counter,) = struct.unpack_from("<H", data, 6)
         pos = 8
-    size, pos = _read_uleb(data, pos, _MAX_LENGTH_BYTES, "HEADER stream header length")
+    size, pos = _readuleb128(data, pos, _MAX_LENGTH_BYTES, "HEADER stream header length")
     if not STREAM_HEADER_MIN <= size <= STREAM_HEADER_MAX:
         raise WireError(f"HEADER stream header: {size} bytes, must be {STREAM_HEADER_MIN}..{STREAM_HEADER_MAX}")
     if pos + size > len(data):
