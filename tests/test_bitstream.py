@@ -247,7 +247,8 @@ def test_header_round_trip(header):
     assert parse_header(data + b"tail") == (header, len(data))
 
 
-def random_walk(seed: int, n: int, t: int, gaps: bool):
+def random_walk(seed: int, n: int, t: int, gaps: bool = False) -> list[FrameParams]:
+    """Frames of a random walk in pose and c (pts with gaps if ``gaps``); test_loss_robust uses it too."""
     rng = np.random.default_rng(seed)
     steps = rng.normal(0, [1.5, 1.5, 0.3, 0.3], (n, 4))
     pose = np.array([350.0, 8.0, 160.0, 185.0]) + np.cumsum(steps, axis=0)

@@ -35,6 +35,7 @@ from hypothesis import strategies as st
 
 from facecast.errors import BitstreamError
 from facecast.params import FrameParams
+from test_bitstream import random_walk
 
 SLOW = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -65,15 +66,6 @@ def plain_header(spacing: int = 6, n_c: int = 4, ltr=(3, 2, 0, 0)) -> StreamHead
     return StreamHeader("cd" * 16, Fraction(25), 150, (120, 120, 100, 100), (0, 0, 0, 0),
                         (16, 16, 16, 16), (8, 8, 8, 8), 4, (3, 2, 1, 1)[:n_c],
                         long_term=LongTermCoding(spacing, (12, 12, 10, 10), tuple(ltr[:n_c])))
-
-
-def random_walk(seed: int, n: int, t: int, gaps: bool = False) -> list[FrameParams]:
-    rng = np.random.default_rng(seed)
-    steps = rng.normal(0, [1.5, 1.5, 0.3, 0.3], (n, 4))
-    pose = np.array([350.0, 8.0, 160.0, 185.0]) + np.cumsum(steps, axis=0)
-    c = np.cumsum(rng.normal(0, 60, (n, t)), axis=0) * 0.3 + rng.normal(0, 150, (n, t))
-    pts = np.cumsum(1 + (rng.random(n) < 0.1) * rng.integers(1, 4, n)) if gaps else np.arange(n)
-    return [FrameParams(int(p), pose[i], c[i]) for i, p in enumerate(pts)]
 
 
 def key_for(header: StreamHeader, variances) -> SimpleNamespace:
