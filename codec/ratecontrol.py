@@ -390,12 +390,14 @@ def make_settings(model, allocation: Allocation, rate: Fraction, pose_mean, pose
 
 
 def measure_sample(settings: EncoderSettings, sample: list[Sequence],
-                   weights: np.ndarray, segment_weights=()) -> tuple[float, float]:
+                   weights: np.ndarray, segment_weights=(),
+                   q_schedule: dict[int, int] | None = None) -> tuple[float, float]:
     """(kbit/s, weighted distortion per frame) of the sample, one stream per sequence.
 
     The rate counts stream-file bytes, headers and lengths included, over the
     sequences' durations; the distortion is the weighted squared error of the
     encoder's reconstructions (what the decoder will output), in face-region MSE.
+    A ``q_schedule`` (two-pass: one sequence) applies to every sequence.
     """
     total_bytes, periods, sse, n = 0, 0, 0.0, 0
     h = settings.header
@@ -403,7 +405,7 @@ def measure_sample(settings: EncoderSettings, sample: list[Sequence],
     seg_w = np.repeat(np.asarray(segment_weights, np.float64), sizes) if sizes else np.zeros(0)
     for seq in sample:
         frames = seq.frames()
-        encoder, packets = encode_all(settings, frames)
+        encoder, packets = encode_all(settings, frames, q_schedule)
         total_bytes += encoder.header_bytes + sum(stream_file_bytes(len(p.data)) for p in packets)
         periods += seq.n_periods
         x = np.concatenate([seq.pose, seq.c], axis=1)
@@ -575,11 +577,14 @@ def quantised_gaussian_bits(spread: float, rounding: float, offset: float) -> fl
     """Entropy (bits) of a Gaussian of standard deviation ``spread`` steps through the encoder's quantiser."""
     if spread <= 0:
         return 0.0
-    from scipy.stats import norm
+    # ndtr(-x) is exactly what scipy.stats.norm.sf(x) computes, without its per-call
+    # overhead (the plan calls this thousands of times: 6.7 s of serve's start) or the
+    # import of scipy.stats (3.8 s on a busy machine).
+    from scipy.special import ndtr
     n = np.arange(1, int(8 * spread + 10))
     # |index| >= n  <=>  |r| >= n - offset - rounding
     edges = np.maximum(n - offset - rounding, 0.0)
-    tail = 2 * norm.sf(edges / spread)
+    tail = 2 * ndtr(-(edges / spread))
     p0 = 1 - tail[0]
     pn = (tail - np.append(tail[1:], 0.0)) / 2           # each sign
     p = np.concatenate([[p0], pn, pn])
@@ -693,6 +698,37 @@ def fit_windows(settings: EncoderSettings, sequence: Sequence, max_rounds: int =
     return schedule
 
 
+def refine_windows(settings: EncoderSettings, sequence: Sequence, schedule: dict[int, int],
+                   target_kbps: float, max_tries: int = 200, finest: int = -4) -> dict[int, int]:
+    """``schedule`` made finer where the budget allows: fitting every second leaves the
+    average below target (the second over budget decides), so each packet (in a
+    long-term stream each intra packet, which its interval follows) is tried one
+    eighth-octave finer, coarsest first, and kept so if every second still fits and
+    the average stays on target. At most ``max_tries`` encodes; q no finer than
+    ``finest``."""
+    if settings.budget_bytes is None:
+        return schedule
+    free = EncoderSettings(**{**settings.__dict__, "budget_bytes": None})
+    _, packets = encode_all(free, sequence.frames(), schedule)
+    long_term = settings.header.long_term is not None
+    pts = [p.pts for p in packets if not long_term or (p.intra and not p.repeat)]
+    schedule, tries, improved = dict(schedule), 0, True
+    while improved and tries < max_tries:
+        improved = False
+        for t in sorted(pts, key=lambda t: -schedule.get(t, 0)):
+            if tries >= max_tries:
+                break
+            q = schedule.get(t, 0)
+            if q <= finest:
+                continue
+            trial = {**schedule, t: q - 1}
+            tries += 1
+            kbps, fits = _fitted_rate(settings, sequence, trial)
+            if fits and kbps <= target_kbps:
+                schedule, improved = trial, True
+    return {t: q for t, q in schedule.items() if q != 0}
+
+
 def _references_of(inside: list, packets: list) -> list:
     """The intra packets whose intervals the packets ``inside`` lie in. In a long-term
     stream a regular packet keeps its reference's q, so coarsening an intra packet
@@ -734,7 +770,21 @@ def plan_two_pass(model, kbps: float, sequence: Sequence, rate: Fraction | float
     if settings.budget_bytes is None:
         return settings, {}
     target = kbps * RATE_MARGIN
-    best = (settings, fit_windows(settings, sequence))
+    weights = distortion_weights(model)
+    seg_weights = segment_distortion_weights(model)
+
+    def distortion(candidate: EncoderSettings, schedule: dict[int, int]) -> float:
+        free = EncoderSettings(**{**candidate.__dict__, "budget_bytes": None})
+        return measure_sample(free, [sequence], weights, seg_weights, schedule)[1]
+
+    # Finer steps spend the average rate that fitting every second left over, but
+    # the seconds over budget then pay with coarser q: in a long-term stream a whole
+    # interval follows its intra packet's q, so at the start of a 3-s clip (the
+    # header in its first second) finer steps bought 10-17 eighth-octaves more on the
+    # first two intervals and cost 1 dB. So the candidate kept is the least
+    # distorting that fits, not the finest.
+    first = fit_windows(settings, sequence)
+    best, best_distortion = (settings, first), distortion(settings, first)
     h = settings.header
     for finer in range(1, 4):
         if min(h.c_step_code, *h.pose_step_codes, *(s.step_code for s in h.segments)) - finer < 0:
@@ -748,8 +798,11 @@ def plan_two_pass(model, kbps: float, sequence: Sequence, rate: Fraction | float
         schedule = fit_windows(candidate, sequence)
         if _fitted_rate(candidate, sequence, schedule)[0] > target:
             break
-        best = (candidate, schedule)
+        d = distortion(candidate, schedule)
+        if d < best_distortion:
+            best, best_distortion = (candidate, schedule), d
     s, schedule = best
+    schedule = refine_windows(s, sequence, schedule, target)
     if s.rdo > 0:
         lo, hi = s.rdo / 4, s.rdo            # lower multiplier, more bits
         for _ in range(6):
@@ -770,4 +823,4 @@ __all__ = ["Sequence", "sensitivities", "distortion_weights", "water_level", "rd
            "pose_statistics", "fit_rho_codes", "fit_segment_rho_codes", "segment_distortion_weights",
            "Allocation", "allocate", "plan_stream",
            "measure_sample", "gaussian_kbps", "quantised_gaussian_bits", "window_bytes",
-           "fit_windows", "plan_two_pass"]
+           "fit_windows", "refine_windows", "plan_two_pass"]

@@ -20,7 +20,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial import Delaunay
 
 from facecast.errors import ModelError
 
@@ -34,6 +33,8 @@ SAMPLE_INTERPOLATION = cv2.INTER_CUBIC
 
 def triangulate(points: np.ndarray) -> np.ndarray:
     """Delaunay triangles (T, 3) int32 of ``points`` (p, 2), counter-clockwise in (x, y)."""
+    from scipy.spatial import Delaunay      # here: scipy.spatial takes seconds to import, and a
+                                            # receiver or a live server never triangulates
     tri = Delaunay(points).simplices.astype(np.int32)
     a, b, c = points[tri[:, 0]], points[tri[:, 1]], points[tri[:, 2]]
     area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])

@@ -14,7 +14,7 @@ from facecast.codec.encoder import EncoderSettings, encode_all, stream_file_byte
 from facecast.model.combined import project
 from facecast.model.modelio import load_model, save_model
 from facecast.codec.quantise import STEP_TABLE
-from facecast.codec.ratecontrol import (allocate, distortion_weights, measure_sample, plan_stream, plan_two_pass, quantised_gaussian_bits, rd_bound, sensitivities, water_level, window_bytes)
+from facecast.codec.ratecontrol import (RATE_MARGIN, allocate, distortion_weights, fit_windows, measure_sample, plan_stream, plan_two_pass, quantised_gaussian_bits, rd_bound, refine_windows, segment_distortion_weights, sensitivities, water_level, window_bytes)
 from facecast.params import Sequence
 from facecast.corpus.reader import iter_labelled_frames
 
@@ -160,3 +160,26 @@ def test_a_plan_writes_version_1_unless_long_term_prediction_has_packets_to_pred
     assert live.header.version == 2 and live.header.long_term.ref_spacing == 13
     blind = plan_stream(model, 2.0, 25, frames_per_packet=4)            # no sample: the defaults
     assert blind.header.long_term.ref_spacing == 4 and blind.budget_bytes == 250
+
+
+def test_refining_a_fitted_schedule_spends_the_rate_left_and_lowers_the_distortion(model, sequences):
+    """Fitting every second leaves the average below target; refine_windows makes packets
+    (in a long-term stream, intra packets and so their intervals) finer while every second
+    still fits: the rate rises, stays on target, and the distortion falls."""
+    seq = Sequence(np.concatenate([s.pose for s in sequences[:2]]),
+                   np.concatenate([s.c for s in sequences[:2]]))
+    weights, seg_weights = distortion_weights(model), segment_distortion_weights(model)
+    gains = []
+    for long_term in (False, True):
+        s = plan_stream(model, 2.0, 25, sample=[seq], frames_per_packet=1, long_term=long_term)
+        fitted = fit_windows(s, seq)
+        refined = refine_windows(s, seq, fitted, 2.0 * RATE_MARGIN)
+        free = EncoderSettings(**{**s.__dict__, "budget_bytes": None})
+        k0, d0 = measure_sample(free, [seq], weights, seg_weights, fitted)
+        k1, d1 = measure_sample(free, [seq], weights, seg_weights, refined)
+        assert k0 <= k1 <= 2.0 and d1 <= d0
+        encoder, packets = encode_all(free, seq.frames(), refined)
+        assert seconds_over_budget(encoder.header_bytes, packets, 25, s.budget_bytes,
+                                   encoder.header_time) <= s.budget_bytes
+        gains.append(d0 - d1)
+    assert max(gains) > 0, gains
