@@ -22,6 +22,21 @@ def positive_int(text: str) -> int:
     return value
 
 
+def zmq_endpoint(text: str) -> str:
+    """A ZeroMQ endpoint. libzmq takes the port of ``tcp://HOST:PORT`` modulo 65536 (99999
+    binds 34463, -1 binds 65535) without a word, so the port is checked here: ``*`` or 0..65535."""
+    transport, sep, rest = text.partition("://")
+    if not sep or not rest or transport not in ("tcp", "ipc", "inproc"):
+        raise argparse.ArgumentTypeError(f"expected an endpoint like tcp://127.0.0.1:5555, got {text!r}")
+    if transport == "tcp":
+        host, colon, port = rest.rpartition(":")
+        if not colon or not host:
+            raise argparse.ArgumentTypeError(f"expected tcp://HOST:PORT, got {text!r}")
+        if port != "*" and not (port.isdigit() and 0 <= int(port) <= 65535):
+            raise argparse.ArgumentTypeError(f"the port of {text!r} must be * or 0..65535")
+    return text
+
+
 def key_value(text: str) -> tuple[str, float]:
     key, sep, value = text.partition("=")
     try:

@@ -13,6 +13,7 @@ from facecast.cli.args import emit, fraction, key_value, number_in, positive_int
 from facecast.cli.batch import SCHEDULER_HELP, build_runner, memory_size, scheduler_client
 from facecast.cli.codec import add_commands, add_eval_codec
 from facecast.cli.segments import add_eval as add_eval_segments
+from facecast.cli.evalnet import add_eval_net
 from facecast.errors import FacecastError, ModelError
 
 # Each area adds its own commands from its own module (tracking, network, speech,
@@ -206,6 +207,7 @@ def _add_eval(sub) -> None:
     e.set_defaults(func=cmd_eval_reconstruct)
     add_eval_codec(esub)
     add_eval_segments(esub)
+    add_eval_net(esub)              # eval net: cli/evalnet.py
     for area in AREAS:
         area.add_eval(esub)
 
@@ -281,13 +283,20 @@ def main(argv: list[str] | None = None) -> int:
         for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ.setdefault(var, "1")
     try:
-        return args.func(args)
+        status = args.func(args)
+        sys.stdout.flush()            # inside the try: a reader that has gone shows up here
+        return status
     except FacecastError as exc:
         print(f"facecast: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("facecast: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # `facecast info MODEL | head`: the reader has gone, which is not an error of ours.
+        # Point stdout at /dev/null so that the interpreter's final flush does not raise again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":

@@ -161,3 +161,25 @@ def test_demo_writes_a_video_and_prints_psnr(synthetic_root, tmp_path, capsys):
     assert match, out
     assert 20.0 < float(match.group(1)) < 60.0
     assert "syn003" in out
+
+
+def test_a_reader_that_goes_away_is_not_a_traceback(model_file):
+    """`facecast info MODEL | head -0`: the pipe closes before facecast writes; it exits
+    quietly with 141 (SIGPIPE's shell status), not with Python's 'Exception ignored ...
+    BrokenPipeError' on stderr."""
+    p = subprocess.Popen([sys.executable, "-m", "facecast.cli.main", "info", str(model_file)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()
+    err = p.stderr.read().decode()
+    p.stderr.close()
+    assert p.wait(timeout=60) == 141, err
+    assert "Traceback" not in err and "BrokenPipe" not in err, err
+
+
+@pytest.mark.parametrize("command", [["relay", "--connect", "tcp://127.0.0.1:5555", "--bind"],
+                                     ["play", "--connect"]])
+@pytest.mark.parametrize("endpoint", ["tcp://127.0.0.1:99999", "tcp://127.0.0.1:-1", "127.0.0.1:5555",
+                                      "tcp://:5555", "udp://127.0.0.1:5"])
+def test_an_endpoint_libzmq_would_take_modulo_65536_is_refused(command, endpoint, capsys):
+    code, _, err = run([*command, endpoint], capsys)
+    assert code == 2 and endpoint in err and "Traceback" not in err, err

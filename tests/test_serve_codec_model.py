@@ -303,8 +303,20 @@ def test_a_model_bind_that_cannot_bind_is_one_error_naming_it(full, stream, tmp_
     path, _ = full
     fcs = tmp_path / "talk.fcs"
     write_stream(fcs, *stream)
-    code, _, err = run_cli(["serve", path, fcs, "--bind", "tcp://127.0.0.1:*", "--model-bind", "bogus"],
-                           capsys)
+    import socket
+    taken = socket.socket()                  # a port in use: a well-formed endpoint that cannot bind
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    busy = f"tcp://127.0.0.1:{taken.getsockname()[1]}"
+    try:
+        code, _, err = run_cli(["serve", path, fcs, "--bind", "tcp://127.0.0.1:*", "--model-bind", busy],
+                               capsys)
+    finally:
+        taken.close()
     lines = err.strip().splitlines()
     assert code != 0 and len(lines) == 1
-    assert lines[0].startswith("facecast: error: --model-bind bogus: cannot bind")
+    assert lines[0].startswith(f"facecast: error: --model-bind {busy}: cannot bind")
+    # One that is not an endpoint at all is argparse's: usage and one line naming the option.
+    code, _, err = run_cli(["serve", path, fcs, "--bind", "tcp://127.0.0.1:*", "--model-bind", "bogus"],
+                           capsys)
+    assert code == 2 and "argument --model-bind" in err and "bogus" in err and "Traceback" not in err
