@@ -252,7 +252,12 @@ def cmd_decode(args) -> int:
     counts = {"poses_skipped": len(boxes) - len(good), "gaps_reanchored": 0, "frames_not_held": 0,
               "canvas_clamped": False, "frames_beyond_limit": 0,
               "packets_not_decoded": decoding["packets_not_decoded"]}
-    background, shift = _decode_canvas(args, args.stream, good, counts)
+    from facecast.model.plate import plate_of
+    plate = plate_of(model)
+    if plate is not None and args.background == "grey" and args.size is None:
+        background, shift = plate.image, np.zeros(2)     # the talker in their frame
+    else:
+        background, shift = _decode_canvas(args, args.stream, good, counts)
     rate = float(header.rate)
     n = write_mp4(args.output, _rendered(model, frames, boxes, background, shift,
                                          int(MAX_GAP_SECONDS * rate), counts), fps=rate)
@@ -312,9 +317,13 @@ def cmd_compact(args) -> int:
     from facecast.model.compact import save_compact
     from facecast.model.modelio import load_model
 
-    model_id = save_compact(load_model(args.model), args.output, args.components)
+    plate_corpus = None
+    if args.plate is not None:
+        from facecast.corpus.reader import open_corpus
+        plate_corpus = open_corpus(args.plate)
+    model_id = save_compact(load_model(args.model), args.output, args.components, plate_corpus)
     print(f"{args.output}: codec model {model_id}, {os.path.getsize(args.output):,} bytes, "
-          f"from {args.model}", file=sys.stderr)
+          f"from {args.model}{' with a background plate' if plate_corpus else ''}", file=sys.stderr)
     return 0
 
 
@@ -326,6 +335,9 @@ def add_commands(subparsers) -> None:
     p.add_argument("-o", "--output", required=True, help="codec model file to write")
     p.add_argument("--components", type=positive_int, default=None,
                    help="keep only the first N combined parameters (default all)")
+    p.add_argument("--plate", metavar="CORPUS", default=None,
+                   help="carry a background plate (the training frame nearest the mean shape) "
+                        "from CORPUS, the corpus the model was built from")
     p.set_defaults(func=cmd_compact)
 
     p = subparsers.add_parser("encode", help="encode parameters (a corpus clip or a parameter file) "
@@ -353,10 +365,12 @@ def add_commands(subparsers) -> None:
     p.add_argument("stream")
     p.add_argument("-o", "--output", required=True, help="mp4 to write")
     p.add_argument("--background", default="grey",
-                   help="'grey' (flat 128, the default) or an image file to render the face onto")
+                   help="'grey' (flat 128, the default) or an image file to render the face onto; "
+                        "a codec model with a background plate draws into its plate unless "
+                        "--background or --size is given")
     p.add_argument("--size", type=frame_size, default=None,
                    help="frame size WxH in the stream's coordinates (e.g. 360x288 for GRID); default: "
-                        "a crop around the decoded faces, or the background image's size")
+                        "the model's plate, a crop around the decoded faces, or the background image's size")
     p.add_argument("--json", action="store_true",
                    help="print a JSON summary: frames written, decoded, and what each limit did")
     p.set_defaults(func=cmd_decode)

@@ -14,7 +14,7 @@ import sys
 import threading
 from pathlib import Path
 
-from facecast.cli.args import frames_per_packet, interval_seconds, kbit_rate, number_in, positive_int
+from facecast.cli.args import frames_per_packet, interval_seconds, kbit_rate, number_in, positive_int, zmq_endpoint
 
 
 _speed = number_in(0.1, 100, "a speed factor")
@@ -144,6 +144,35 @@ def _serve_source(args, model, stop, served):
                           args.two_pass)
 
 
+def _serve_audio(args, source):
+    """The sound sent beside ``source`` (spec/wire.md "Audio"), or None: ``--audio-from``'s,
+    else the source's own (a video file, or a corpus clip's video); never with --no-audio.
+    A source without sound (a stream or parameter file, a device, a URL) sends none."""
+    from facecast.net.audio import count_video_frames, file_audio
+    from facecast.net.sources import source_kind
+
+    if args.no_audio:
+        return None
+    path, periods = args.audio_from, source.periods
+    if path is None:
+        given = Path(args.input)
+        if source.live is not None and source_kind(args.input) is None:
+            path = given
+        elif given.is_dir():
+            from facecast.corpus.reader import open_corpus
+            corpus = open_corpus(given)
+            path = (corpus.clip(args.clip) if args.clip else corpus.clips[0]).video
+    if path is None:
+        return None
+    if periods is None:                 # a tracked file: its passes are its frames
+        periods = count_video_frames(path)
+    feed = file_audio(path, periods, source.header.rate, args.audio_kbps, loop=args.loop)
+    if feed is None and args.audio_from is not None:
+        from facecast.net.sources import SourceError
+        raise SourceError(f"--audio-from {args.audio_from}: no audio stream")
+    return feed
+
+
 def _tracking_summary(report: dict) -> str:
     return (f"facecast: serve: {report['frames']} frames tracked live, {report['fits_cut_short']} "
             f"fits cut short, {report['fits_skipped']} skipped, {report['frames_dropped']} dropped, "
@@ -166,11 +195,13 @@ def cmd_serve(args) -> int:
     with signals as stop, blas_threads(1):
         # What receivers fetch: the codec model (about a tenth of the file) unless --full-model.
         # The source is still made with the full model (the tracker needs its modes).
-        served = served_model(model, args.model, full=args.full_model)
+        served = served_model(model, args.model, full=args.full_model, plate_source=args.input)
         source = _serve_source(args, model, stop, served)
         try:
+            source.audio = _serve_audio(args, source)
             pub = Publisher(served, args.bind, curve, args.model_bind, max_delay_ms=args.wire_delay)
             try:
+                pub.web = _web_server(args, pub._lookup)     # --websocket: page, model, stream
                 start = {"bound": pub.endpoint, "model_service": pub.model_endpoint,
                          "model_id": pub.model_id, "model_bytes": len(pub.model_bytes),
                          "model_served": served.how, "session": pub.session, "source": source.name,
@@ -178,11 +209,17 @@ def cmd_serve(args) -> int:
                 if source.live is not None:
                     start.update(live=True, rate=str(source.header.rate),
                                  fitting=source.live.fitting, blas=source.live.blas)
+                if pub.web is not None:
+                    start["page"] = pub.web.url
                 print(json.dumps(start), file=sys.stderr, flush=True)
                 pub.stop_event = stop
                 stats = pub.run(source, loop=args.loop, speed=args.speed, stop=stop,
                                 warmup_s=args.warmup or 0.0)
+                if pub.web is not None:
+                    stats["web"] = dict(pub.web.stats)
             finally:
+                if pub.web is not None:
+                    pub.web.close()
                 pub.close()
         finally:
             source.close()
@@ -192,6 +229,28 @@ def cmd_serve(args) -> int:
     if args.json:
         print(json.dumps(stats))
     return 0
+
+
+# ---------------------------------------------------------------- --websocket (serve, relay)
+
+
+def _websocket_options(p, models: str) -> None:
+    p.add_argument("--websocket", type=_port, default=None, metavar="PORT",
+                   help=f"also serve the browser receiver on http://HOST:PORT/: the page, {models} "
+                        "at /models/<id>, and the stream as WebSocket messages at /stream (0: any "
+                        "free port; needs the extra 'web'; spec/wire.md \"WebSocket\")")
+    p.add_argument("--websocket-host", default="127.0.0.1", metavar="HOST",
+                   help="the interface --websocket listens on (default 127.0.0.1; 0.0.0.0: every one)")
+
+
+def _web_server(args, models):
+    """The web server --websocket asks for (None without it); WebError names the option."""
+    if args.websocket is None:
+        return None
+    from facecast.web.server import WebServer
+
+    return WebServer(args.websocket, args.websocket_host, models,
+                     label=f"--websocket {args.websocket}")
 
 
 # ---------------------------------------------------------------- relay
@@ -205,13 +264,24 @@ def cmd_relay(args) -> int:
     downstream = load_curve(args.curve_secret, None, args.curve_clients)
     relay = Relay(args.connect, args.bind, args.cache, upstream, downstream, args.model_bind,
                   args.model_endpoint, log=lambda text: print(f"facecast: {text}", file=sys.stderr))
-    print(json.dumps({"bound": relay.endpoint, "model_service": relay.model_endpoint,
-                      "upstream": args.connect}), file=sys.stderr, flush=True)
+    try:
+        relay.web = _web_server(args, relay._lookup)      # --websocket: page, cached models, stream
+    except BaseException:
+        relay.close()
+        raise
+    started = {"bound": relay.endpoint, "model_service": relay.model_endpoint, "upstream": args.connect}
+    if relay.web is not None:
+        started["page"] = relay.web.url
+    print(json.dumps(started), file=sys.stderr, flush=True)
     signals = _StopOnSignals("relay")
     try:
         with signals as stop:
             stats = relay.run(stop)
+        if relay.web is not None:
+            stats["web"] = dict(relay.web.stats)
     finally:
+        if relay.web is not None:
+            relay.web.close()
         relay.close()
     signals.said()
     if args.json:
@@ -359,7 +429,7 @@ def add_commands(subparsers) -> None:
                         "(encoded here at --kbps); or video tracked live and encoded one-pass: a "
                         "video file (played at its own rate), a capture device /dev/videoN, or a "
                         "URL (rtsp://, http://, udp://, rtp://, ...)")
-    p.add_argument("--bind", required=True, help="endpoint to bind, e.g. tcp://127.0.0.1:5555 "
+    p.add_argument("--bind", required=True, type=zmq_endpoint, help="endpoint to bind, e.g. tcp://127.0.0.1:5555 "
                                                  "(tcp://127.0.0.1:* picks a free port)")
     p.add_argument("--loop", action="store_true",
                    help="start again at the end, for ever (pts continue); an error for a capture "
@@ -382,7 +452,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("--clip", default=None, help="which clip of a corpus folder (default the first)")
     p.add_argument("--two-pass", action="store_true",
                    help="plan the rate from the input itself (slower to start; default one-pass, live)")
-    p.add_argument("--model-bind", default=None, metavar="ENDPOINT",
+    p.add_argument("--model-bind", default=None, type=zmq_endpoint, metavar="ENDPOINT",
                    help=_MODEL_BIND_HELP)
     p.add_argument("--full-model", action="store_true",
                    help="serve MODEL itself to receivers that lack it, not its codec model (by "
@@ -393,23 +463,33 @@ def add_commands(subparsers) -> None:
                         "source cannot)")
     p.add_argument("--warmup", type=duration_seconds, default=None,
                    help="seconds to wait (serving models) before the first packet")
+    p.add_argument("--no-audio", action="store_true",
+                   help="send no sound (by default a video file's or a corpus clip's sound goes "
+                        "beside the face: Opus, 48 kHz mono; spec/wire.md \"Audio\")")
+    p.add_argument("--audio-kbps", type=number_in(6, 128, "an Opus rate in kbit/s"), default=16.0,
+                   help="the sound's Opus rate in kbit/s (default 16; 6..128)")
+    p.add_argument("--audio-from", default=None, metavar="MEDIA",
+                   help="take the sound from this media file (e.g. the video a stream file was "
+                        "encoded from); sample 0 at its first video frame, pts 0 of the stream")
     p.add_argument("--json", action="store_true", help="print what was sent, as JSON, at the end")
     _curve_options(p, server=True, client=False)
+    _websocket_options(p, "the codec model the stream names")
     p.set_defaults(func=cmd_serve)
 
     p = subparsers.add_parser("relay", help="forward a broadcast from one SUB to one PUB, serving models")
-    p.add_argument("--connect", required=True, help="upstream endpoint (a publisher or relay)")
-    p.add_argument("--bind", required=True, help="downstream endpoint to bind")
+    p.add_argument("--connect", required=True, type=zmq_endpoint, help="upstream endpoint (a publisher or relay)")
+    p.add_argument("--bind", required=True, type=zmq_endpoint, help="downstream endpoint to bind")
     p.add_argument("--cache", default=None, help="model cache folder (default ~/.cache/facecast/models)")
-    p.add_argument("--model-bind", default=None, metavar="ENDPOINT", help=_MODEL_BIND_HELP)
-    p.add_argument("--model-endpoint", default=None,
+    p.add_argument("--model-bind", default=None, type=zmq_endpoint, metavar="ENDPOINT", help=_MODEL_BIND_HELP)
+    p.add_argument("--model-endpoint", default=None, type=zmq_endpoint,
                    help="upstream model service (default: the upstream host, the port its HEADER names)")
     p.add_argument("--json", action="store_true", help="print counts as JSON at the end")
     _curve_options(p, server=True, client=True)
+    _websocket_options(p, "the models in the relay's cache")
     p.set_defaults(func=cmd_relay)
 
     p = subparsers.add_parser("play", help="subscribe, decode and render the face live")
-    p.add_argument("--connect", required=True, help="a publisher's or relay's endpoint")
+    p.add_argument("--connect", required=True, type=zmq_endpoint, help="a publisher's or relay's endpoint")
     p.add_argument("-o", "--output", default=None, help="an mp4 to write, or - for raw rgb24 frames "
                                                         "on stdout (size in the JSON)")
     p.add_argument("--frames", type=positive_int, default=None, help="stop after N frames")
@@ -428,7 +508,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON summary at the end")
     p.add_argument("--model", default=None, help="the model to use; a stream for another is refused")
     p.add_argument("--cache", default=None, help="model cache folder (default ~/.cache/facecast/models)")
-    p.add_argument("--model-endpoint", default=None, help="model service (default: from the stream)")
+    p.add_argument("--model-endpoint", default=None, type=zmq_endpoint, help="model service (default: from the stream)")
     p.add_argument("--size", type=_size, default=None,
                    help="canvas WxH in stream coordinates (default: a crop around the first face)")
     p.add_argument("--timeout", type=duration_seconds, default=None, help="stop after this many seconds")

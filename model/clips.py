@@ -12,8 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from facecast.corpus.reader import (Clip, Corpus, iter_labelled_frames, open_corpus, read_landmarks,
-                                    video_rate)
+from facecast.corpus.reader import (Clip, Corpus, clip_hash, iter_labelled_frames, open_corpus,
+                                    read_landmarks, video_rate)
+from facecast.errors import CorpusError, ModelError
 from facecast.model.combined import Model, project
 from facecast.params import ParamFileError, Sequence, check_params_fit, load_params
 
@@ -59,3 +60,24 @@ def input_params(model, path: Path, clip_name: str | None) -> tuple[Sequence, st
             raise ParamFileError(f"{clip.landmarks}: no frame with landmarks to encode")
         return items[0].sequence, clip.name, items[0]
     return check_params_fit(path, load_params(path), model), path.stem, None
+
+
+def check_training_corpus(model: Model, corpus: Corpus) -> None:
+    """CorpusError unless ``corpus`` holds ``model``'s training clips with the same content.
+
+    The model's ``clip_hashes`` say what each training clip was; a corpus with the
+    same clip names may hold other data (the bootstrap's tracked landmarks and the
+    original ones, or another talker's clips of the same names).
+    """
+    clips = model.meta.get("clips") or []
+    hashes = model.meta.get("clip_hashes")
+    if hashes is None:
+        return                      # a model older than clip hashes: nothing to check against
+    if len(hashes) != len(clips):
+        raise ModelError(f"the model lists {len(clips)} clips but {len(hashes)} clip hashes")
+    wanted = sorted({int(c) for c, _ in model.training_frames}) if model.training_frames is not None \
+        else range(len(clips))
+    for i in wanted:
+        if clip_hash(corpus.clip(clips[i])) != hashes[i]:
+            raise CorpusError(f"{corpus.root}: clip {clips[i]!r} is not the one the model was "
+                              f"built from (its video or landmarks differ)")

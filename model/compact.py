@@ -17,6 +17,7 @@ Its arrays (beyond the model's reference and shape arrays, and combined_variance
 | `appearance_mean` | `<f4` | (3N,) | a_mean |
 | `shape_combined` | `<f8` | (t_s, t) | Q_s |
 | `training_poses` | `<f4` | (n, 4) | optional, as in the model file (rate control's pose statistics) |
+| `plate_png`, `plate_alpha` | `<u1` | (nbytes,), (N,) | optional: the background plate (spec/model.md "Background plate") |
 
 Meta ``source_model_id`` names the full model it came from. It is a model of its
 own: its id is its own content hash, and streams made with it name it.
@@ -29,7 +30,25 @@ which this issue may not make, would give ``Model`` an optional folded form and
 let ``codec/modelio.load_model`` read both formats, dispatching on meta
 ``format``: see benchmarks/codec_notes.md.)
 
-    facecast compact MODEL -o CODEC_MODEL [--components N]
+    facecast compact MODEL -o CODEC_MODEL [--components N] [--plate CORPUS]
+
+With ``--plate CORPUS`` (the corpus the model was built from; its clips are checked
+against the model's ``clip_hashes``) the codec model also carries a background plate
+(model/plate.py; arrays ``plate_png``, ``plate_alpha`` and meta ``plate``), about 0.1 MB
+for GRID (a 90 KB PNG of a 360 x 288 frame; 3.37 MB in all): receivers then draw the face
+into a still of the talker instead of onto grey.
+A plate is never inherited from the model compacted; its id changes with the plate.
+
+For ``facecast serve`` (net/models.py ``served_model``), the least surprising rule, since
+a plate puts a picture of the talker's room into a file broadcast to every receiver:
+a plate is served only when one was asked for. A codec model kept beside the model as
+``MODEL.codec.fcm`` is served as it is, plate or not, while it names this model, so
+``facecast compact MODEL -o MODEL.codec.fcm --plate CORPUS`` once makes every later serve
+send the plate. When serve must make the codec model itself, ``served_plate_corpus(model,
+source)`` says whether the source it streams is a corpus holding the model's training clips
+(its plate's clip among them), the one case where the plate could be made there and then;
+serve (net/models.py, cli/net.py) does not ask it yet: until it does, a codec model serve
+makes has no plate.
 """
 
 from __future__ import annotations
@@ -43,8 +62,9 @@ from facecast.model.modelfile import MAX_MODEL_BYTES, write_model_file
 from facecast.model.modelio import CODEC_CONTENT_VERSION, CODEC_FORMAT
 from facecast.errors import ModelError
 
-def compact_arrays(model: Model, components: int | None = None) -> tuple[dict, dict]:
-    """(meta, arrays) of the codec model of ``model``, keeping its first ``components`` c."""
+def compact_arrays(model: Model, components: int | None = None, plate=None) -> tuple[dict, dict]:
+    """(meta, arrays) of the codec model of ``model``, keeping its first ``components`` c,
+    with the background ``plate`` (model/plate.py ``Plate``) if one is given."""
     from facecast.model.segments import owns_pixels
 
     if owns_pixels(model):
@@ -82,16 +102,49 @@ def compact_arrays(model: Model, components: int | None = None) -> tuple[dict, d
     if model.training_poses is not None:
         arrays["training_poses"] = model.training_poses.astype("<f4")
         arrays["training_frames"] = model.training_frames.astype("<i4")
+    # The background plate (model/plate.py), only when one is given: never inherited.
+    meta.pop("plate", None)
+    if plate is not None:
+        from facecast.model.plate import plate_arrays
+        meta["plate"], more = plate_arrays(plate)
+        arrays.update(more)
     return meta, arrays
 
 
-def save_compact(model: Model, path: str | os.PathLike, components: int | None = None) -> str:
+def save_compact(model: Model, path: str | os.PathLike, components: int | None = None,
+                 plate_corpus=None) -> str:
     """Write the codec model of ``model``; returns its id. A codec model is for receivers, so
     one larger than a reader accepts (``MAX_MODEL_BYTES``, spec/model.md "Limits") is refused
-    before it is written."""
-    meta, arrays = compact_arrays(model, components)
+    before it is written. With ``plate_corpus`` (the corpus ``model`` was built from, checked
+    by its clip hashes) it carries a background plate (model/plate.py)."""
+    plate = None
+    if plate_corpus is not None:
+        from facecast.model.plate import make_plate
+        plate = make_plate(model, plate_corpus)
+    meta, arrays = compact_arrays(model, components, plate)
     payload = sum(-(-a.nbytes // 64) * 64 for a in arrays.values())
     if payload > MAX_MODEL_BYTES:
         raise ModelError(f"the codec model would be over {payload:,} bytes, more than a receiver "
                          f"accepts (MAX_MODEL_BYTES = {MAX_MODEL_BYTES:,}): use fewer --components")
     return write_model_file(path, meta, arrays)
+
+
+def served_plate_corpus(model: Model, source):
+    """The corpus to make ``model``'s plate from when serve streams ``source``: the source
+    itself if it is a corpus folder holding every training clip of ``model`` with the content
+    its ``clip_hashes`` record; else None (a parameter file, a camera, another corpus)."""
+    from pathlib import Path
+
+    from facecast.corpus.reader import open_corpus
+    from facecast.errors import CorpusError
+    from facecast.model.clips import check_training_corpus
+
+    if source is None or not Path(source).is_dir() or model.training_frames is None \
+            or not model.meta.get("clip_hashes"):
+        return None
+    try:
+        corpus = open_corpus(source)
+        check_training_corpus(model, corpus)
+    except (CorpusError, ModelError, OSError):
+        return None
+    return corpus

@@ -251,7 +251,10 @@ def codec_model_of(meta: dict, a: dict, model_id: str, path) -> Model:
     ref = reference_of(a, path)
     # Equation (2) unchanged: appearance "modes" P_a Q_a, combined modes [Q_s; I].
     combined = np.concatenate([a["shape_combined"], np.eye(t)], axis=0)
-    return Model(
+    # The background plate (optional; spec/model.md "Background plate"), checked before use.
+    from facecast.model.plate import attach_plate, read_plate
+    plate = read_plate(meta, a, n, str(path))
+    model = Model(
         mean_shape=np.array(a["mean_shape"]), shape_modes=np.array(a["shape_modes"]),
         shape_variances=np.array(a["shape_variances"]), reference=ref,
         appearance_mean=np.array(a["appearance_mean"]),
@@ -260,6 +263,8 @@ def codec_model_of(meta: dict, a: dict, model_id: str, path) -> Model:
         combined_modes=combined, combined_variances=np.array(a["combined_variances"]),
         meta=meta, model_id=model_id,
         training_poses=poses, training_frames=frames)
+    attach_plate(model, plate)
+    return model
 
 
 def _check_points(meta: dict, p: int, path) -> None:
@@ -406,4 +411,5 @@ def model_info(model: Model) -> dict:
         "clips": len(meta.get("clips", [])),
         "frames_skipped": meta.get("frames_skipped"),
         "reference_size": list(model.reference.size),
+        "plate": meta.get("plate") if codec else None,      # {width, height, clip, frame}
     }

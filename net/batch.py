@@ -78,6 +78,13 @@ class Batcher:
         self._info: dict | None = None
         self._broadcast_at: float | None = None
         self.stats = {"messages": 0, "packets": 0, "packet_bytes": 0, "wire_bytes": 0, "headers": 0}
+        # Sound (spec/wire.md "Audio"): AUDIO messages of their own, aggregated as packets are.
+        self.audio_counter = 0
+        self._audio: list[bytes] = []
+        self._audio_pts = 0                # the first pending audio packet's pts
+        self._audio_bytes = 0
+        self._audio_opened: float | None = None
+        self.audio_stats = {"audio_messages": 0, "audio_packets": 0, "audio_bytes": 0, "audio_wire_bytes": 0}
 
     # ------------------------------------------------------------ the stream header
 
@@ -118,20 +125,65 @@ class Batcher:
         self._pending.append(data)
         self._pending_bytes += len(data)
         self._intra |= bool(intra)
-        if (self.max_delay_ms == 0 or now >= self.deadline() or self._pending_bytes >= self.max_bytes
+        if (self.max_delay_ms == 0 or now >= self._video_deadline() or self._pending_bytes >= self.max_bytes
                 or len(self._pending) == wire.MAX_PACKETS_PER_MESSAGE
-                or (next_at is not None and next_at > self.deadline())):
-            out += self.flush(now)
+                or (next_at is not None and next_at > self._video_deadline())):
+            out += self._flush_video(now)
         return out
 
-    def deadline(self) -> float:
-        """When the pending packets must go (``flush``); infinity if none is pending."""
+    def _video_deadline(self) -> float:
         if self._opened is None:
             return math.inf
         return self._opened + self.max_delay_ms / 1000.0
 
+    def deadline(self) -> float:
+        """When the pending packets (or audio packets) must go (``flush``); infinity if none is pending."""
+        audio = math.inf if self._audio_opened is None else self._audio_opened + self.max_delay_ms / 1000.0
+        return min(self._video_deadline(), audio)
+
     def flush(self, now: float | None = None) -> list[list[bytes]]:
-        """The pending packets as one message (none if nothing is pending)."""
+        """The pending packets as one message, then the pending audio packets as one (none
+        if nothing is pending)."""
+        return self._flush_video(now) + self._flush_audio()
+
+    # ------------------------------------------------------------ sound
+
+    def audio(self, pts: int, data: bytes, now: float) -> list[list[bytes]]:
+        """Add one Opus packet (20 ms from ``pts``, 48 kHz samples on the session's timeline),
+        ready now; the AUDIO messages due. Held back as packets are (``max_delay_ms``, 16 a
+        message, ``max_bytes``); a message holds consecutive packets only."""
+        from facecast.net.audio import FRAME_SAMPLES, MAX_AUDIO_PACKETS
+
+        data = bytes(data)
+        out = []
+        if self._audio and (pts != self._audio_pts + FRAME_SAMPLES * len(self._audio)
+                            or len(self._audio) == MAX_AUDIO_PACKETS
+                            or self._audio_bytes + len(data) > self.max_bytes):
+            out += self._flush_audio()
+        if not self._audio:
+            self._audio_opened, self._audio_pts = now, pts
+        self._audio.append(data)
+        self._audio_bytes += len(data)
+        if (self.max_delay_ms == 0 or now >= self._audio_opened + self.max_delay_ms / 1000.0
+                or len(self._audio) == MAX_AUDIO_PACKETS or self._audio_bytes >= self.max_bytes):
+            out += self._flush_audio()
+        return out
+
+    def _flush_audio(self) -> list[list[bytes]]:
+        if not self._audio:
+            return []
+        from facecast.net.audio import audio_message
+
+        message = audio_message(self.audio_counter, self.wall_ms(), self._audio_pts, self._audio)
+        self.audio_counter = (self.audio_counter + len(self._audio)) & 0xFFFFFFFF
+        self.audio_stats["audio_messages"] += 1
+        self.audio_stats["audio_packets"] += len(self._audio)
+        self.audio_stats["audio_bytes"] += self._audio_bytes
+        self.audio_stats["audio_wire_bytes"] += len(message[0])
+        self._audio, self._audio_bytes, self._audio_opened = [], 0, None
+        return [self._count(message)]
+
+    def _flush_video(self, now: float | None = None) -> list[list[bytes]]:
         if not self._pending:
             return []
         # The offset goes with every message that holds an intra packet (a receiver may

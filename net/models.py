@@ -409,6 +409,7 @@ class ServedModel:
     stands_for: str | None = None
     path: Path | None = None
     how: str = ""
+    has_plate: bool = False       # a codec model with a background plate (spec/model.md)
 
     @classmethod
     def of_file(cls, path, how: str = "the model file") -> ServedModel:
@@ -433,13 +434,15 @@ def codec_model_path(model_path) -> Path:
     return Path(f"{os.fspath(model_path)}{CODEC_SUFFIX}")
 
 
-def served_model(model, model_path, full: bool = False) -> ServedModel:
+def served_model(model, model_path, full: bool = False, plate_source=None) -> ServedModel:
     """What a publisher of streams made with ``model`` (read from ``model_path``) serves.
 
     Its codec model, read from beside it when that one was made from this very model, else
     made and kept there. ``model_path`` itself when ``full`` (``serve --full-model``), when it
     is a codec model already, or when its codec model cannot stand in for it (the reason
-    is in ``how``)."""
+    is in ``how``). When ``plate_source`` (what serve streams) is the corpus the model was
+    built from, the codec model carries a background plate (model/plate.py): one kept
+    without a plate is made again with one."""
     from facecast.model.modelio import CODEC_FORMAT
 
     if full:
@@ -451,10 +454,14 @@ def served_model(model, model_path, full: bool = False) -> ServedModel:
         return ServedModel.of_file(model_path, "the full model: its streams carry segment weights, "
                                                "which a codec model does not hold")
     cached = _cached_codec_model(codec_model_path(model_path), model)
-    if cached is not None:
+    if cached is not None and cached.has_plate:
+        return cached
+    from facecast.model.compact import served_plate_corpus
+    plate_corpus = served_plate_corpus(model, plate_source)
+    if cached is not None and plate_corpus is None:
         return cached
     try:
-        return _made_codec_model(model, codec_model_path(model_path))
+        return _made_codec_model(model, codec_model_path(model_path), plate_corpus)
     except ModelError as exc:           # a model compact refuses (too many pixels, too large)
         return ServedModel.of_file(model_path, f"the full model: no codec model: {exc}")
 
@@ -473,28 +480,29 @@ def _cached_codec_model(path: Path, model) -> ServedModel | None:
     if (meta.get("format") != CODEC_FORMAT or meta.get("source_model_id") != model.model_id
             or meta.get("components") != model.t_combined or data[-32:-16].hex() != kept.model_id):
         return None                     # (the last: replaced between the two reads)
-    return ServedModel(data, kept.model_id, model.model_id, path, f"its codec model, read from {path}")
+    return ServedModel(data, kept.model_id, model.model_id, path, f"its codec model, read from {path}",
+                       has_plate="plate" in meta)
 
 
-def _made_codec_model(model, path: Path) -> ServedModel:
+def _made_codec_model(model, path: Path, plate_corpus=None) -> ServedModel:
     """``model``'s codec model, made now and kept at ``path`` (written atomically: a reader
     sees the old file or the new, never part of one); held in memory only if the folder
     cannot take it."""
     from facecast.model.compact import save_compact
 
     try:
-        model_id = save_compact(model, path)
+        model_id = save_compact(model, path, plate_corpus=plate_corpus)
         data = read_regular(path, MAX_MODEL_BYTES, "MAX_MODEL_BYTES")
         how = f"its codec model, made and kept in {path}"
     except (OSError, ModelFileError) as exc:
         # A read-only folder or a full disk: serve it all the same, made again at each start.
         import tempfile
         with tempfile.TemporaryDirectory(prefix="facecast-codec-") as folder:
-            model_id = save_compact(model, Path(folder) / "codec.fcm")
+            model_id = save_compact(model, Path(folder) / "codec.fcm", plate_corpus=plate_corpus)
             data = (Path(folder) / "codec.fcm").read_bytes()
         why = getattr(exc, "strerror", None) or str(exc)
         how = f"its codec model, made ({path} not written: {why})"
-    return ServedModel(data, model_id, model.model_id, path, how)
+    return ServedModel(data, model_id, model.model_id, path, how, has_plate=plate_corpus is not None)
 
 
 def model_service_bind(endpoint: str) -> str | None:

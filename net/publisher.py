@@ -34,6 +34,7 @@ stays bounded however slow the machine. ``LiveTracking`` counts both and the del
 
 from __future__ import annotations
 
+import math
 import secrets
 import threading
 import time
@@ -71,6 +72,7 @@ class Source:
     kbps: float | None = None
     live: LiveTracking | None = None            # a tracked source: sent as encoded, measured
     on_close: Callable[[], None] | None = None  # releases a device, URL or file
+    audio: object | None = None     # a net/audio.py AudioFeed: the sound, sent beside (spec/wire.md "Audio")
 
     def close(self) -> None:
         if self.on_close is not None:
@@ -164,6 +166,8 @@ class LiveTracking:
         self._captured: deque[tuple[int, float]] = deque()     # (pts, capture time), not yet sent
 
     def captured(self, pts: int, when: float) -> None:
+        if self.frames == 0:
+            self.first_capture = (pts, when)    # the capture clock, which the sound follows
         self.frames += 1
         self._captured.append((pts, when))
 
@@ -297,6 +301,10 @@ class Publisher:
         self.stats = {"packets": 0, "headers": 0, "bytes": 0, "model_requests": 0, "late_s_max": 0.0,
                       "messages": 0, "wire_bytes": 0}
         self.stop_event = None          # a threading.Event: waits end within 100 ms of it
+        self._audio = self._audio_origin = None     # the sound being sent (run), and its clock's origin
+        # A web server (web/server.py; `serve --websocket`): every message sent and the welcome
+        # go to it too, unchanged (``forward``/``set_welcome`` never wait). None: no web.
+        self.web = None
 
     def _bind_model_service(self, endpoint: str) -> str:
         """Bind the model service; an error names --model-bind (and closes both sockets)."""
@@ -346,8 +354,12 @@ class Publisher:
         if self.batcher.welcome is not self._welcome:
             self._welcome = self.batcher.welcome
             self.pub.setsockopt(zmq.XPUB_WELCOME_MSG, self._welcome)
+            if self.web is not None:
+                self.web.set_welcome(self._welcome)
         for message in messages:
             self.pub.send_multipart(message)
+            if self.web is not None:
+                self.web.forward(message)
             self.stats["messages"] += 1
             self.stats["wire_bytes"] += sum(len(f) for f in message)
         for _ in range(1000):                   # MAX_SUBSCRIPTIONS_PER_PASS (spec/wire.md)
@@ -362,6 +374,8 @@ class Publisher:
                 "source": source.name[:64]}
         if source.kbps is not None:
             info["kbps"] = float(source.kbps)
+        if source.audio is not None:
+            info.update(source.audio.info())
         self._send(self.batcher.header(source.header.to_bytes(), info, now))
         self.stats["headers"] = self.batcher.stats["headers"]
 
@@ -375,12 +389,29 @@ class Publisher:
         batch at its deadline on the way."""
         while not stop.is_set():
             now = clock()
+            next_audio = self._send_audio(now)
             if self.batcher.deadline() <= now:
                 self._send(self.batcher.flush(now))
                 continue
             if now >= due:
                 return
-            self.serve_models((min(due, self.batcher.deadline()) - now) / speed)
+            self.serve_models((min(due, self.batcher.deadline(), next_audio) - now) / speed)
+
+    def _send_audio(self, now: float) -> float:
+        """Send the sound's packets complete by ``now`` (the batcher's clock, stream
+        seconds); when the next one will be (infinity: no sound, or none before the origin)."""
+        feed, origin = self._audio, self._audio_origin
+        if feed is None or origin is None:
+            return math.inf
+        while True:
+            ready = feed.next_ready_s()
+            if ready is None:
+                self._audio = None
+                return math.inf
+            if origin + ready > now:
+                return origin + ready
+            for pts, data in feed.take(ready):
+                self._send(self.batcher.audio(pts, data, now))
 
     def run(self, source: Source, loop: bool = False, speed: float = 1.0,
             stop: threading.Event | None = None, warmup_s: float = 0.0) -> dict:
@@ -417,6 +448,9 @@ class Publisher:
         def clock() -> float:
             return time.monotonic() * speed
         pts_offset, first_pts = 0, None
+        # The sound: its time 0 is video pts 0, on the clock the packets are paced by
+        # (``_audio_origin``, set at the first packet: the start, or the first capture).
+        self._audio, self._audio_origin = source.audio, None
         while not stop.is_set():
             sent_any = False
             for packet in source.packets:
@@ -424,7 +458,14 @@ class Publisher:
                     break
                 if first_pts is None:
                     first_pts = packet.pts
+                    if source.live is None:
+                        self._audio_origin = start * speed - first_pts / fps
+                    else:
+                        pts0, when0 = getattr(source.live, "first_capture", (packet.pts, time.monotonic()))
+                        self._audio_origin = when0 * speed - pts0 / fps
                 next_at = None
+                if source.live is not None:
+                    self._send_audio(clock())
                 if source.live is None:
                     due = start + (packet.send_time + pts_offset - first_pts) / fps / speed
                     # Paced by the clock; a live source slower than real time is sent as it comes.
@@ -438,6 +479,7 @@ class Publisher:
                 if packet.intra:
                     self.send_header(source, clock())
                 self.send_packet(packet, pts_offset, clock(), next_at)
+                last_end = packet.pts + packet.n_frames + pts_offset     # the video's end so far (the sound's too)
                 if source.live is not None:
                     source.live.sent(packet, time.monotonic())
                 sent_any = True
@@ -445,7 +487,16 @@ class Publisher:
                 break
             pts_offset += source.periods
         if not stop.is_set():
+            if self._audio is not None and self._audio_origin is not None:
+                # The sound to the end of the last frame (and the encoder's tail, a packet
+                # more): sent when due.
+                from facecast.net.audio import FRAME_SAMPLES, SAMPLE_RATE
+                video_end = last_end / fps        # on the sound's clock: origin + pts / fps
+                self._wait_until(self._audio_origin + video_end + 2 * FRAME_SAMPLES / SAMPLE_RATE,
+                                 clock, speed, stop)
             self._send(self.batcher.end(clock()))
+        if source.audio is not None:
+            self.stats.update(self.batcher.audio_stats)
 
     def close(self) -> None:
         self.pub.close(0)

@@ -31,6 +31,10 @@ frame itself was ready at the publisher: the send time less the frame's distance
 frame periods, from the newest frame of its message (the time a packet waited to be
 aggregated, or a frame waited for the rest of its packet).
 
+An AUDIO message (spec/wire.md "Audio") yields no frame: its Opus packets go to
+``on_audio`` as ``ReceivedAudio`` (pts in 48 kHz samples on the session's timeline),
+counted in ``audio_stats`` (``audio_lost`` by the audio counter, as PACKET's by theirs).
+
 ``handle`` raises nothing but ``ForeignModelError`` (spec/wire.md: drop, never die).
 """
 
@@ -47,7 +51,7 @@ from facecast.net import wire
 from facecast.errors import BitstreamError, FacecastError
 from facecast.params import FrameParams
 
-__all__ = ["ForeignModelError", "LossModel", "ModelPendingError", "Received", "Receiver"]
+__all__ = ["ForeignModelError", "LossModel", "ModelPendingError", "Received", "ReceivedAudio", "Receiver"]
 
 
 class ForeignModelError(FacecastError, LookupError):
@@ -68,6 +72,19 @@ class Received:
     arrival: float        # receiver's clock (the caller's) when its message arrived
     ready_us: int | None = None   # publisher clock when this frame was ready (default send_us)
     guessed: bool = False         # decoded from a guess at a lost reference (Decoder conceal=True)
+
+
+@dataclass(frozen=True, eq=False)
+class ReceivedAudio:
+    """One Opus packet of an AUDIO message: ``pts`` in 48 kHz samples on the session's
+    timeline (sample 0 is video pts 0, spec/wire.md "Audio"), ``samples`` long."""
+
+    session: int
+    pts: int
+    data: bytes
+    samples: int
+    send_us: int
+    arrival: float
 
 
 class LossModel:
@@ -97,6 +114,12 @@ class LossModel:
         return False
 
 
+# How far behind the expected seq a packet may be and still continue the stream: intra
+# repeats (`encode --repeat-intra`) carry their original's seq, and a lost repeat is
+# counted by the wire counter without taking a seq.
+SEQ_REPEAT_SLACK = 16
+
+
 class Receiver:
     """Messages of one broadcast in, ``Received`` frames out (see the module docstring).
 
@@ -122,19 +145,51 @@ class Receiver:
         self.pts_offset = 0
         self._last_counter: int | None = None    # version 1: the last packet's counter
         self._next_counter: int | None = None    # version 2: the next packet's, mod 2**16
+        self._next_seq: int | None = None        # the bitstream seq the next packet should have
         self._session_info: dict = {}
         self.ended = False
         self.stats = {"messages": 0, "malformed": 0, "lost_packets": 0, "undecodable_packets": 0,
                       "waiting_packets": 0, "stale_packets": 0, "decoded_frames": 0, "packets": 0,
                       "headers": 0, "sessions": 0, "model_errors": 0, "model_pending": 0, "unfit_headers": 0,
                       "internal_errors": 0, "simulated_drops": 0, "packet_bytes": 0, "wire_bytes": 0,
-                      "orphan_packets": 0, "guessed_reference_packets": 0}
+                      "orphan_packets": 0, "guessed_reference_packets": 0, "seq_discontinuities": 0}
         self.last_error: str | None = None
+        # Sound (spec/wire.md "Audio"): each AUDIO packet of the current session goes to
+        # ``on_audio(ReceivedAudio)``; none is kept here. Counted apart from the video.
+        self.on_audio: Callable[[ReceivedAudio], None] | None = None
+        self._next_audio_counter: int | None = None
+        self.audio_stats = {"audio_messages": 0, "audio_packets": 0, "audio_lost": 0, "audio_bytes": 0,
+                            "audio_stale": 0, "audio_orphans": 0}
+
+    def _audio(self, msg: wire.Message, arrival: float) -> list[Received]:
+        """An AUDIO message: its packets handed to ``on_audio``, losses counted by the
+        audio counter as PACKET's are by theirs; no frame comes of it."""
+        audio, stats = msg.audio, self.audio_stats
+        n = len(audio.packets)
+        stats["audio_messages"] += 1
+        if self.session is None or self.version != 2:
+            stats["audio_orphans"] += n
+            return []
+        if self._next_audio_counter is not None:
+            step = (audio.counter - self._next_audio_counter) % wire.COUNTER_MOD
+            if step >= wire.COUNTER_MOD // 2:
+                stats["audio_stale"] += n
+                return []
+            stats["audio_lost"] += step
+        self._next_audio_counter = (audio.counter + n) % wire.COUNTER_MOD
+        stats["audio_packets"] += n
+        stats["audio_bytes"] += sum(len(p) for p in audio.packets)
+        if self.on_audio is not None:
+            for i, packet in enumerate(audio.packets):
+                self.on_audio(ReceivedAudio(self.session, audio.pts + i * audio.frame_samples, packet,
+                                            audio.frame_samples, audio.send_us, arrival))
+        return []
 
     def _new_session(self, session: int, version: int) -> None:
         self.session, self.version = session, version
         self.header_bytes = self.header = self.decoder = None
-        self._last_counter = self._next_counter = None
+        self._last_counter = self._next_counter = self._next_seq = None
+        self._next_audio_counter = None
         self._session_info = {}
         self.pts_offset = 0
         self.ended = False
@@ -172,6 +227,8 @@ class Receiver:
             return []
         if env.session is not None and (env.session != self.session or msg.version != self.version):
             self._new_session(env.session, msg.version)
+        if msg.audio is not None:
+            return self._audio(msg, arrival)
         if env.kind == wire.HEADER:
             return self._header(msg)
         if env.kind == wire.END:
@@ -192,6 +249,7 @@ class Receiver:
                 if step < wire.COUNTER_MOD // 2:
                     self.stats["lost_packets"] += step
             self._next_counter = env.counter
+            self._next_seq = None         # losses counted here: the next packet sets the seq
         self._session_info.update(msg.info)
         info = dict(self._session_info)
         if msg.stream_header == self.header_bytes:
@@ -241,9 +299,12 @@ class Receiver:
                 self.stats["stale_packets"] += 1
                 return []
             self.stats["lost_packets"] += step - 1
+            lost = step - 1
+        else:
+            lost = None
         self._last_counter = env.counter
         self.pts_offset = env.pts_offset
-        return self._decode(msg.packets, env.session, env.send_us, arrival)
+        return self._decode(msg.packets, env.session, env.send_us, arrival, lost)
 
     def _packet_v2(self, msg: wire.Message, arrival: float) -> list[Received]:
         env = msg.envelope
@@ -254,22 +315,47 @@ class Receiver:
             return []
         self.stats["packets"] += n
         self.stats["packet_bytes"] += sum(len(p) for p in msg.packets)
+        lost = None
         if self._next_counter is not None:
             step = (env.counter - self._next_counter) % wire.COUNTER_MOD
             if step >= wire.COUNTER_MOD // 2:         # a duplicate or one from the past
                 self.stats["stale_packets"] += n
                 return []
             self.stats["lost_packets"] += step
+            lost = step
         self._next_counter = (env.counter + n) % wire.COUNTER_MOD
         if env.pts_offset is not None:
             self.pts_offset = env.pts_offset
-        return self._decode(msg.packets, self.session, env.send_us, arrival)
+        return self._decode(msg.packets, self.session, env.send_us, arrival, lost)
 
-    def _decode(self, packets, session: int, send_us: int, arrival: float) -> list[Received]:
+    def _check_seq(self, packet: bytes, lost: int | None) -> None:
+        """Forget the decoder's reference where the packets' seq jumps (spec/wire.md, "A
+        receiver must drop", the seq rule): ``lost`` packets lost before this one by the
+        counters, so its seq should be the last one's + 1 + lost (mod 128). A looped stream
+        file starts its seq again at each pass; a guess at a lost intra packet made across
+        that (its cadence is the other pass's) put frames most of a pass late. A repeated
+        intra packet carries its original's seq, behind: up to 16 behind is continuous."""
+        seq, intra = packet[0] & 0x7F, bool(packet[0] >> 7)
+        if self._next_seq is not None and lost is not None:
+            drift = (seq - (self._next_seq + lost)) % 128
+            if drift >= 128 - SEQ_REPEAT_SLACK:          # a repeat, or a lost one counted
+                if intra:
+                    return                              # a repeat: the seq goes on after it
+                self._next_seq = (seq + 1) % 128
+                return
+            if drift != 0 and self.decoder is not None:
+                self.stats["seq_discontinuities"] += 1
+                self.decoder.reset()
+        self._next_seq = (seq + 1) % 128
+
+    def _decode(self, packets, session: int, send_us: int, arrival: float,
+                lost: int | None = None) -> list[Received]:
         """The frames of a message's packets, in order; each packet a decoder rejects is
         counted and the next one tried (an intra packet later in the message decodes)."""
         frames = []                     # (frame, guessed)
-        for packet in packets:
+        for i, packet in enumerate(packets):
+            if packet:
+                self._check_seq(packet, lost if i == 0 else 0)
             if self.decoder is None:
                 self.stats["waiting_packets"] += 1
                 continue

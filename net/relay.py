@@ -110,6 +110,9 @@ class Relay:
         self._welcome: bytes = b""
         self.last_error: str | None = None
         self._last_log = -LOG_INTERVAL_S
+        # A web server (web/server.py; `relay --websocket`): what the relay forwards and its
+        # welcome go to it too, unchanged; it serves the relay's models (``_lookup``). None: no web.
+        self.web = None
 
     def _subscribe(self) -> zmq.Socket:
         sub = configure(self.ctx.socket(zmq.SUB), self.upstream_curve, server=False,
@@ -223,6 +226,8 @@ class Relay:
         elif env.kind == wire.END and msg.version == 2 and env.session == self._welcome_session:
             self._set_welcome(None, b"", {})        # that stream is over: joiners wait for the next
         self.pub.send_multipart(frames)
+        if self.web is not None:
+            self.web.forward(frames)
         self.stats["forwarded"] += 1
 
     def _set_welcome(self, session: int | None, stream_header: bytes, info: dict) -> None:
@@ -235,6 +240,8 @@ class Relay:
         if welcome != self._welcome:
             self._welcome = welcome
             self.pub.setsockopt(zmq.XPUB_WELCOME_MSG, welcome)
+            if self.web is not None:
+                self.web.set_welcome(welcome)
             self.stats["welcomes"] += 1
 
     def _drop_subscriptions(self) -> None:

@@ -12,6 +12,7 @@ kind       code  after the kind byte
 HEADER     1     session (u32), [counter (u16)], the stream header, [an info map]
 PACKET     2     counter (u16), send time (u16 ms), [pts offset], 1..16 bitstream packets
 END        3     session (u32)
+AUDIO      0     kind byte 0x01: counter, send time, pts, 1..16 Opus packets (below; Opus: net/audio.py)
 =========  ====  ===========================================================
 
 A PACKET message carries several packets when the publisher aggregates them
@@ -42,6 +43,15 @@ from facecast.codec.bitstream import HEADER_MAX_BYTES, HEADER_MIN_BYTES, uleb128
 from facecast.errors import FacecastError
 
 __all__ = [
+    "AUDIO",
+    "AUDIO_KIND_BYTE",
+    "AudioMessage",
+    "FRAME_CODES",
+    "MAX_AUDIO_PACKETS",
+    "MAX_AUDIO_PACKET_BYTES",
+    "MAX_AUDIO_PTS",
+    "audio_message",
+    "parse_audio",
     "BAD_REQUEST",
     "COUNTER_MOD",
     "END",
@@ -102,7 +112,9 @@ MAX_FRAMES = 3                      # the most frames any version-1 message has
 MAX_PTS_OFFSET = (1 << 40) - 1
 MAX_DELAY_MS = 1000                 # the most a publisher may hold a packet back (info max_delay_ms)
 INFO_KEYS = {"model_port": int, "model_bytes": int, "kbps": float, "intra_frames": int,
-             "source": str, "max_delay_ms": int}
+             "source": str, "max_delay_ms": int,
+             # the stream's sound (spec/wire.md "Audio"; net/audio.py): announced, informative
+             "audio_codec": str, "audio_rate": int, "audio_channels": int, "audio_kbps": float}
 
 # ---------------------------------------------------------------- version 2: constants
 
@@ -120,6 +132,8 @@ _FLAG_COUNTER = 0x20                # HEADER: a counter follows the session
 _FLAG_INFO = 0x10                   # HEADER: an info map follows the stream header
 _MAX_LENGTH_BYTES = 3               # a LEB128 length (1..65535)
 _MAX_OFFSET_BYTES = 6               # a LEB128 pts offset (0..2**40-1)
+AUDIO = 0                           # Envelope2.kind of an AUDIO message (net/audio.py)
+AUDIO_KIND_BYTE = 0x01              # its kind byte: kind bits 00, flags 000001; other 00 bytes reserved
 
 
 @dataclass(frozen=True)
@@ -164,6 +178,7 @@ class Message:
     packets: tuple[bytes, ...] = ()            # PACKET
     version: int = VERSION
     has_info: bool = True         # HEADER: whether an info map came (version 1: always)
+    audio: object | None = None   # AUDIO: a net/audio.py AudioMessage
 
     @property
     def packet(self) -> bytes:
@@ -406,6 +421,10 @@ def _parse_v2(frames: list[bytes], now_ms: int | None) -> Message:
     if len(data) < 2:
         raise WireError(f"envelope: {len(data)} bytes, a version-2 message has at least 2")
     kind, flags = data[1] >> 6, data[1] & 0x3F
+    if data[1] == AUDIO_KIND_BYTE:                 # kind 00, flags 000001 (spec/wire.md "Audio")
+        audio = parse_audio(data, time.time_ns() // 1_000_000 if now_ms is None else now_ms)
+        env = Envelope2(AUDIO, counter=audio.counter, send_us=audio.send_us, count=len(audio.packets))
+        return Message(env, version=VERSION2, audio=audio)
     if kind not in KINDS:
         raise WireError(f"envelope kind: {kind} is not one of {sorted(KINDS)}")
     if kind == PACKET:
@@ -489,3 +508,78 @@ class ModelReply:
         if total > MAX_MODEL_BYTES:
             raise WireError(f"model reply total: {total} bytes, at most {MAX_MODEL_BYTES}")
         return cls(status, total, offset)
+
+
+# ---------------------------------------------------------------- the AUDIO message (spec "Audio")
+
+MAX_AUDIO_PACKETS = 16             # packets a message (the count's 4 bits)
+MAX_AUDIO_PACKET_BYTES = 1275      # RFC 6716 3.2.1: the largest frame
+MAX_AUDIO_PTS = (1 << 40) - 1      # 265 days at 48 kHz
+FRAME_SAMPLES_DEFAULT = 960        # 20 ms
+# The packet durations a message may state (bits 7..4 of its format byte): Opus's frame sizes.
+FRAME_CODES = {0: 120, 1: 240, 2: 480, 3: 960, 4: 1920, 5: 2880}
+_CODE_OF = {v: k for k, v in FRAME_CODES.items()}
+_MAX_AUDIO_PTS_BYTES = 6
+
+@dataclass(frozen=True)
+class AudioMessage:
+    """A parsed AUDIO message: packet ``i`` starts at ``pts + i * frame_samples``."""
+
+    counter: int                    # the first packet's audio counter, mod 2**16
+    send_us: int                    # the send time unwrapped against the receiver's clock
+    pts: int                        # 48 kHz samples on the session's timeline
+    frame_samples: int              # every packet's duration, in samples
+    packets: tuple[bytes, ...]
+
+
+def audio_message(counter: int, send_ms: int, pts: int, packets, frame_samples: int = FRAME_SAMPLES_DEFAULT) -> list[bytes]:
+    """An AUDIO message (one frame): ``packets`` (1..16 Opus packets of ``frame_samples``
+    each, in order), the first one's ``counter`` and ``pts``, sent at ``send_ms``."""
+    packets = [bytes(p) for p in packets]
+    if not 1 <= len(packets) <= MAX_AUDIO_PACKETS:
+        raise WireError(f"AUDIO: {len(packets)} packets, a message carries 1..{MAX_AUDIO_PACKETS}")
+    if any(not 1 <= len(p) <= MAX_AUDIO_PACKET_BYTES for p in packets):
+        raise WireError(f"AUDIO packet: every packet is 1..{MAX_AUDIO_PACKET_BYTES} bytes")
+    if frame_samples not in _CODE_OF:
+        raise WireError(f"AUDIO frame: {frame_samples} samples, one of {sorted(_CODE_OF)}")
+    if not 0 <= pts <= MAX_AUDIO_PTS:
+        raise WireError(f"AUDIO pts: {pts} is outside 0..2**40-1")
+    head = struct.pack("<BBHH", MAGIC2, AUDIO_KIND_BYTE, counter % COUNTER_MOD,
+                       send_ms % COUNTER_MOD)
+    fmt = bytes([(_CODE_OF[frame_samples] << 4) | (len(packets) - 1)])
+    lengths = b"".join(uleb128(len(p)) for p in packets[:-1])
+    return [head + uleb128(pts) + fmt + lengths + b"".join(packets)]
+
+
+def parse_audio(data: bytes, now_ms: int) -> AudioMessage:
+    """An AUDIO message's fields (its kind byte already read as 0x01); WireError naming the
+    field otherwise (checks A1..A5 of spec/wire.md)."""
+    if len(data) < 9:                                                   # A1
+        raise WireError(f"AUDIO: {len(data)} bytes, at least 9 with one packet")
+    counter, ms16 = struct.unpack_from("<HH", data, 2)
+    pts, pos = _readuleb128(data, 6, _MAX_AUDIO_PTS_BYTES, "AUDIO pts")              # A2
+    if pts > MAX_AUDIO_PTS:
+        raise WireError(f"AUDIO pts: {pts} is outside 0..2**40-1")
+    if pos >= len(data):
+        raise WireError("AUDIO format: the message ends before it")
+    fmt = data[pos]
+    pos += 1
+    if fmt >> 4 not in FRAME_CODES:                                     # A3
+        raise WireError(f"AUDIO format: frame code {fmt >> 4}, one of {sorted(FRAME_CODES)}")
+    count = (fmt & 0x0F) + 1
+    lengths = []
+    for _ in range(count - 1):                                          # A4
+        n, pos = _readuleb128(data, pos, 2, "AUDIO length")
+        if not 1 <= n <= MAX_AUDIO_PACKET_BYTES:
+            raise WireError(f"AUDIO length: {n}, must be 1..{MAX_AUDIO_PACKET_BYTES}")
+        lengths.append(n)
+    last = len(data) - pos - sum(lengths)
+    if not 1 <= last <= MAX_AUDIO_PACKET_BYTES:                         # A5
+        raise WireError(f"AUDIO packet: the last packet is {last} bytes, must be "
+                             f"1..{MAX_AUDIO_PACKET_BYTES}")
+    packets = []
+    for n in lengths + [last]:
+        packets.append(bytes(data[pos:pos + n]))
+        pos += n
+    return AudioMessage(counter, unwrap_ms(ms16, now_ms) * 1000, pts, FRAME_CODES[fmt >> 4],
+                        tuple(packets))

@@ -20,12 +20,16 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import select
 import socket
+import struct
 import sys
 import threading
 import time
+from collections import deque
 from http.server import BaseHTTPRequestHandler
+from urllib.parse import parse_qs, urlsplit
 
 import cv2
 import numpy as np
@@ -41,7 +45,10 @@ REQUEST_TIMEOUT = 10.0       # seconds any one socket read or write may wait
 REQUEST_DEADLINE = 30.0      # seconds from the connection for the request line and headers
 MAX_CONNECTIONS = 64         # connections served at once; more are answered 503
 MAX_STREAMS = 16             # of which MJPEG streams (each holds its connection while it plays)
-PATHS = ("/", "/index.html", "/state.json", "/frame.jpg", "/stream.mjpg")
+PATHS = ("/", "/index.html", "/state.json", "/frame.jpg", "/stream.mjpg", "/audio.pcm")
+# The sound (spec/wire.md "Audio"): the newest chunks the player handed over, for the page's
+# WebAudio to fetch (``GET /audio.pcm?after=SEQ``): at most this many (3 s of 20 ms chunks).
+MAX_AUDIO_CHUNKS = 150
 
 _BUSY = (b"HTTP/1.0 503 Service Unavailable\r\nContent-Type: text/plain\r\nContent-Length: 5\r\n"
          b"Connection: close\r\n\r\nbusy\n")
@@ -57,6 +64,7 @@ td { padding: 2px 10px 2px 0; } td:first-child { color: #aaa; }
 <h1 style="font-size:16px">facecast: live view</h1>
 <img id="face" src="/stream.mjpg" alt="the rebuilt face">
 <table id="state"><tbody></tbody></table>
+<button id="sound">sound: off (click to hear it)</button>
 <script>
 const rows = [["model", "model"], ["state", "state"], ["frames", "frames"], ["fps", "fps"],
   ["bitrate (kbit/s)", "kbps"], ["lost packets", "lost_packets"], ["concealed frames", "concealed_frames"],
@@ -78,6 +86,47 @@ async function refresh() {
   } catch (e) { /* the player stopped: keep the last state */ }
 }
 setInterval(refresh, 500); refresh();
+// The sound (when the stream has some): PCM chunks from /audio.pcm, each played through
+// WebAudio at the time the player said it is due (it hands them over ~100 ms ahead), one
+// after the other; a browser starts sound only after a click, hence the button.
+let audioCtx = null, audioSeq = 0, playHead = 0;
+async function pollAudio() {
+  try {
+    const buf = await (await fetch("/audio.pcm?after=" + audioSeq, {cache: "no-store"})).arrayBuffer();
+    const dv = new DataView(buf);
+    if (buf.byteLength >= 8) {
+      audioSeq = dv.getUint32(0, true);
+      const n = dv.getUint32(4, true);
+      let off = 8;
+      for (let i = 0; i < n && off + 8 <= buf.byteLength; i++) {
+        const until = dv.getFloat32(off, true), len = dv.getUint32(off + 4, true);
+        off += 8;
+        if (off + 2 * len > buf.byteLength) break;
+        const pcm = new Int16Array(buf.slice(off, off + 2 * len));
+        off += 2 * len;
+        if (until < -0.1 || len === 0) continue;           // too late to be in step: not played
+        const ab = audioCtx.createBuffer(1, len, 48000), ch = ab.getChannelData(0);
+        for (let j = 0; j < len; j++) ch[j] = pcm[j] / 32768;
+        const src = audioCtx.createBufferSource();
+        src.buffer = ab; src.connect(audioCtx.destination);
+        let at = audioCtx.currentTime + Math.max(until, 0);
+        if (Math.abs(at - playHead) < 0.01) at = playHead;   // back to back, no click
+        src.start(Math.max(at, audioCtx.currentTime));
+        playHead = at + len / 48000;
+      }
+    }
+  } catch (e) { /* the player stopped */ }
+  setTimeout(pollAudio, 40);
+}
+document.querySelector("#sound").onclick = () => {
+  if (audioCtx) return;
+  audioCtx = new AudioContext({sampleRate: 48000});
+  document.querySelector("#sound").textContent = "sound: on";
+  fetch("/audio.pcm?after=0", {cache: "no-store"}).then(r => r.arrayBuffer()).then(b => {
+    if (b.byteLength >= 8) audioSeq = new DataView(b).getUint32(0, true);   // from now on
+    pollAudio();
+  });
+};
 </script></body></html>
 """
 
@@ -151,6 +200,8 @@ class _Handler(BaseHTTPRequestHandler):
             with self.server.view._cond:
                 body = json.dumps(self.server.view._state).encode()
             self._send(200, "application/json", body)
+        elif path == "/audio.pcm":
+            self._send(200, "application/octet-stream", self.server.view.audio_after(self.path))
         elif path == "/frame.jpg":
             with self.server.view._cond:
                 jpeg = self.server.view._jpeg
@@ -227,6 +278,8 @@ class LiveView:
         self._serial = 0
         self._state: dict = {"state": "waiting for the stream"}
         self._closed = False
+        self._audio: deque = deque(maxlen=MAX_AUDIO_CHUNKS)     # (sequence number, due, PCM bytes)
+        self._audio_seq = 0
         self.quality = quality
         self._slots = threading.BoundedSemaphore(MAX_CONNECTIONS)
         self._streams = threading.BoundedSemaphore(MAX_STREAMS)
@@ -256,6 +309,32 @@ class LiveView:
                 self._serial += 1
             self._state = dict(state)
             self._cond.notify_all()
+
+    def audio(self, pcm: np.ndarray, due: float) -> None:
+        """Keep a chunk of sound (int16 mono 48 kHz) to be heard at ``due`` (time.monotonic())."""
+        pcm = np.ascontiguousarray(np.asarray(pcm, np.int16).ravel()[:48_000])   # 1 s a chunk at most
+        with self._cond:
+            self._audio_seq += 1
+            self._audio.append((self._audio_seq, due, pcm.tobytes()))
+
+    def audio_after(self, request_path: str) -> bytes:
+        """The chunks after sequence number ``after`` (the query), newest MAX_AUDIO_CHUNKS at
+        most: u32 the last sequence number, u32 the count, then per chunk f32 seconds until it
+        is due (negative: late), u32 its samples, the samples (int16), all little-endian."""
+        query = parse_qs(urlsplit(request_path).query)
+        try:
+            after = int(query.get("after", ["0"])[0])
+        except ValueError:
+            after = 0
+        now = time.monotonic()
+        with self._cond:
+            chunks = [c for c in self._audio if c[0] > after]
+            last = self._audio_seq
+        body = [struct.pack("<II", last, len(chunks))]
+        for _, due, data in chunks:
+            until = 0.0 if math.isnan(due) else due - now       # no due time: play at once
+            body.append(struct.pack("<fI", until, len(data) // 2) + data)
+        return b"".join(body)
 
     def close(self) -> None:
         with self._cond:

@@ -72,6 +72,7 @@ from facecast.net.sockets import (
     connect,
     endpoint_host,
 )
+from facecast.model.plate import plate_of
 from facecast.player.renderers import padded_c
 from facecast.player.timeline import Timeline
 from facecast.plugins.outputs import OutputFrame
@@ -108,6 +109,15 @@ RCVHWM = 1000                    # messages queued in the SUB socket (then libzm
 MAX_SAMPLES = 100_000            # latencies, sync errors and output samples kept (the newest)
 MAX_SESSIONS = 1000              # sessions whose first frame's time is kept
 LOG_INTERVAL_S = 1.0             # at most one model error logged a second (all are counted)
+MAX_AUDIO_PENDING = 512          # audio packets presented whose video frames are not yet shown
+MAX_EMITTED = 256                # output frames whose presentation time is kept (10 s at 25 fps)
+# An audio packet this late for its time is passed over (silence, counted in audio_late), not
+# played out of step with the face: the display's catch-up (a frame arriving early moves the
+# clock earlier, the frames now due are skipped) makes the sound of the skipped time late too.
+AUDIO_MAX_LATE_S = 0.06
+AUDIO_LEAD_S = 0.1               # sound is handed to the outputs this long before it is due
+VIDEO_LAG_FRAMES = 50            # output frames whose lateness sets the sound's lip-sync delay (2 s)
+MAX_VIDEO_LAG_S = 0.2            # the most that delay may be (a stalled display is not followed further)
 
 
 class _BadModelError(FacecastError, LookupError):
@@ -223,6 +233,19 @@ class Player:
         self._held = None
         self._models: OrderedDict[str, object] = OrderedDict()
         self.receiver = Receiver(self._model_for, loss, fits=self._fits)
+        # Sound (spec/wire.md "Audio"): packets wait in ``audio`` for their time on the video's
+        # display clock; ``_emitted`` keeps when the newest output frames were shown, to
+        # measure A/V sync (``_present_audio``).
+        from facecast.net.audio import AudioPlayout
+        self.audio = AudioPlayout()
+        self.receiver.on_audio = self._audio_in
+        self._emitted: OrderedDict[int, float] = OrderedDict()
+        self._sync_pending: deque = deque(maxlen=MAX_AUDIO_PENDING)
+        self.av_sync_ms: deque[float] = deque(maxlen=MAX_SAMPLES)
+        self.audio_unmatched = 0
+        self._audio_first_rx: float | None = None
+        self._video_lags: deque[float] = deque(maxlen=VIDEO_LAG_FRAMES)
+        self._video_lag = 0.0
         self.timeline = Timeline(self.interp, 25.0, out_fps, jitter_frames, max_extrapolate)
         self._job: _ModelJob | None = None
         self._bad: OrderedDict[str, str] = OrderedDict()    # model id -> why it does not load
@@ -352,6 +375,13 @@ class Player:
 
     def _canvas(self, model, frame: FrameParams) -> bool:
         """Make the canvas (False: this frame cannot size it; the next one will be tried)."""
+        plate = plate_of(model)
+        if plate is not None and plate.image.shape[0] * plate.image.shape[1] <= MAX_CANVAS_PIXELS:
+            # A model with a background plate: the canvas is the plate, in the stream's own
+            # image coordinates (no crop, no shift; --size does not apply). Its reader allows
+            # 2048 x 2048; one of more than MAX_CANVAS_PIXELS gets the canvas below instead.
+            self._background, self._shift = plate.image, np.zeros(2)
+            return True
         if self.size is not None:
             w, h = self.size
             self._background = np.full((h, w, 3), 128, np.uint8)
@@ -394,6 +424,8 @@ class Player:
         model = self.receiver.model
         if model is None:
             return self.last_frame
+        if getattr(self, "_plate", None) is not plate_of(model):
+            self._plate, self._background = plate_of(model), None    # another plate: a new canvas
         if self._background is None and not self._canvas(model, frame):
             self.absurd_poses += 1
             return self.last_frame
@@ -424,6 +456,9 @@ class Player:
             "latency_ms_p50": percentile(self._recent_latencies, 50),
             "latency_ms_p99": percentile(self._recent_latencies, 99),
             "interp": self.interp.name,
+            # the stream's sound as its info announces it (None: none); an mp4 sink adds
+            # an audio stream when its first frame's state names one
+            "audio": r.info.get("audio_codec"),
         }
 
     def _rates(self) -> dict:
@@ -465,6 +500,7 @@ class Player:
             "first_message_s": self.first_message_s,
             "reanchored": self.timeline.reanchored,
             "reanchored_gaps": self.timeline.reanchored_gaps,
+            "reanchored_late": self.timeline.reanchored_late,
             "skipped_frames": self.skipped,
             "resubscribed": self.resubscribed,
             "clamped_canvas": self.clamped_canvas,
@@ -474,7 +510,105 @@ class Player:
             "model_fetch_errors": self.model_fetch_errors,
         }
         out.update({k: v for k, v in r.stats.items() if k not in out})
+        audio = self._audio_summary()
+        if audio:
+            out["display_lateness_ms_p99"] = out["sync_error_ms_p99"]
+            out["display_lateness_ms_max"] = out["sync_error_ms_max"]
+            out.update(audio)
+            out["sync_error_ms_max"] = audio["av_sync_ms_max"]
         return out
+
+    # ------------------------------------------------------------ sound
+
+    def _audio_in(self, got) -> None:
+        """An AUDIO packet from the receiver: queued until its time."""
+        if self._audio_first_rx is None:
+            self._audio_first_rx = time.monotonic()
+        self.audio.add(got.session, got.pts, got.data, got.samples)
+
+    def _audio_due(self, session: int, pts: int) -> float | None:
+        """When the sound at audio ``pts`` is due on the display clock: where the timeline
+        puts that source instant (``pts / 48000`` s = stream time ``pts / 48000 * rate``)."""
+        tl = self.timeline
+        if tl.anchor is None or tl.session != session:
+            return None
+        from facecast.net.audio import SAMPLE_RATE
+        arrival, p0, _ = tl.anchor
+        lag = min(max(0.0, self._video_lag), MAX_VIDEO_LAG_S * self.speed)
+        return arrival + tl.delay + pts / SAMPLE_RATE - p0 / tl.rate + lag
+
+    def _next_audio_due(self) -> float | None:
+        """When the next audio packet is to be handed over (its due time less the lead)."""
+        head = self.audio.head()
+        due = None if head is None else self._audio_due(head[0], head[1])
+        return None if due is None else due - AUDIO_LEAD_S * self.speed
+
+    def _present_audio(self, now: float) -> None:
+        """Play every audio packet now due (``now``, the display clock) into the sinks that
+        take sound, and note its presentation time for the A/V sync."""
+        from facecast.net.audio import SAMPLE_RATE, AudioChunk
+        tl = self.timeline
+        while (head := self.audio.head()) is not None:
+            session, pts = head[0], head[1]
+            if tl.session is not None and session != tl.session and tl.anchor is not None:
+                self.audio.drop()                     # a session the display has left
+                continue
+            due = self._audio_due(session, pts)
+            # Handed to the outputs up to AUDIO_LEAD_S ahead, as a sound device is fed: it is
+            # heard at its due time, or when handed over if that is later.
+            if due is None or due > now + AUDIO_LEAD_S * self.speed:
+                return
+            if (now - due) / self.speed > AUDIO_MAX_LATE_S:
+                self.audio.drop()
+                continue
+            heard = max(due, now)
+            session, start_pts, pcm = self.audio.present()
+            rate = tl.rate
+            chunk = AudioChunk(pcm, start_pts / SAMPLE_RATE * rate, rate,
+                               due=(heard + (start_pts - pts) / SAMPLE_RATE) / self.speed)
+            for sink in self.sinks:
+                write = getattr(sink, "write_audio", None)
+                if write is not None:
+                    write(chunk)
+            # The output frame showing this instant, and where between it and the next.
+            _, p0, k0 = tl.anchor
+            position = k0 + (pts / SAMPLE_RATE * rate - p0) * tl.out_fps / rate
+            k = math.floor(position + 1e-9)
+            self._sync_pending.append((k, position - k, heard))
+        self._resolve_sync()
+
+    def _resolve_sync(self) -> None:
+        """A/V sync of the audio packets presented whose two video frames are shown:
+        |its presentation time - the video's presentation time of the same source instant|
+        (between the two output frames around it, in proportion)."""
+        while self._sync_pending:
+            k, frac, at = self._sync_pending[0]
+            if self.timeline.next_index <= k + 1:
+                return                               # frame k + 1 not yet shown
+            self._sync_pending.popleft()
+            if k not in self._emitted or k + 1 not in self._emitted:
+                self.audio_unmatched += 1            # skipped frames: no presentation to compare
+                continue
+            video = self._emitted[k] + frac * (self._emitted[k + 1] - self._emitted[k])
+            self.av_sync_ms.append(abs(at - video) / self.speed * 1000)
+
+    def _audio_summary(self) -> dict:
+        """The sound's counts, when the stream has any (``audio_kbps``: its AUDIO messages'
+        packet bytes per second over the time messages were read)."""
+        a, r = self.audio.stats, self.receiver.audio_stats
+        if not r["audio_messages"] and "audio_codec" not in self.receiver.info:
+            return {}
+        seconds = (self._last_rx - self._first_rx) if self._first_rx is not None else 0.0
+        return {"audio": self.receiver.info.get("audio_codec"),
+                "audio_packets": r["audio_packets"], "audio_lost": r["audio_lost"],
+                "audio_kbps": round(8 * r["audio_bytes"] / seconds / 1000, 3) if seconds > 0 else None,
+                **a, "audio_unmatched": self.audio_unmatched,
+                "av_sync_ms_p50": percentile(self.av_sync_ms, 50),
+                "av_sync_ms_p99": percentile(self.av_sync_ms, 99),
+                "av_sync_ms_max": round(max(self.av_sync_ms), 3) if self.av_sync_ms else None,
+                # With sound, the sync error is the A/V one (without, the display's lateness).
+                "sync_error_ms_p99": percentile(self.av_sync_ms, 99),
+                **{k: v for k, v in r.items() if k not in ("audio_packets", "audio_lost")}}
 
     # ------------------------------------------------------------ the loop
 
@@ -551,6 +685,16 @@ class Player:
                                     sample.stream_time, self.state, sample.frame)
                 for sink in self.sinks:
                     sink.write(shown)
+        # Its presentation time, for the A/V sync: when the outputs had it (rendered, written).
+        shown_at = self._clock()
+        self._emitted[sample.index] = shown_at
+        while len(self._emitted) > MAX_EMITTED:
+            self._emitted.popitem(last=False)
+        if not math.isnan(sample.due):
+            # The pictures come this long after their time (rendering): the sound waits as
+            # long (the median over the last VIDEO_LAG_FRAMES), as a lip-sync delay does.
+            self._video_lags.append(shown_at - sample.due)
+            self._video_lag = float(np.median(self._video_lags))
 
     def _subscribe(self) -> zmq.Socket:
         sub = configure(self.ctx.socket(zmq.SUB), self.curve, server=False, max_frame=MAX_BROADCAST_FRAME)
@@ -662,9 +806,13 @@ class Player:
         try:
             while not stopped():
                 due = self._due(last_due)
+                audio_due = self._next_audio_due()        # the sound's time, too
+                if audio_due is not None:
+                    due = audio_due if due is None else min(due, audio_due)
                 wait = 0.05 if due is None else min(0.05, max(0.0, (due - self._clock()) / self.speed))
                 sub, last_message = self._read(sub, wait, last_message, start)
                 last_due, enough = self._emit_due(start, last_due, stopped, frames)
+                self._present_audio(self._clock())
                 if enough:
                     return self.summary()
                 if self._played_out():

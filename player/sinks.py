@@ -34,6 +34,36 @@ class Mp4Sink:
         self._error: BaseException | None = None
         self._thread: threading.Thread | None = None
         self.count = 0
+        self.sound = False          # the file has an audio stream (the stream announced one)
+        self.audio_samples = 0
+
+    def write_audio(self, chunk) -> None:
+        """Sound (a net/audio.py AudioChunk) at its presentation time; kept if the file has
+        an audio stream (decided at the first frame, by the stream's announcement)."""
+        if self.sound and self._error is None:
+            self._queue.put(("audio", chunk))
+
+    def _start_sound(self, fps: float) -> None:
+        """The thread of an mp4 with sound (player/mp4.py ``write_av_mp4``)."""
+        from facecast.player.mp4 import write_av_mp4
+
+        def items():
+            while True:
+                item = self._queue.get()
+                if item is None:
+                    return
+                yield item
+
+        def work():
+            try:
+                self.count, self.audio_samples = write_av_mp4(self.path, items(), fps=fps, crf=self.crf)
+            except BaseException as exc:      # reported by close(), in the player's thread
+                self._error = exc
+                while self._queue.get() is not None:
+                    pass
+
+        self._thread = threading.Thread(target=work, name="facecast-mp4", daemon=True)
+        self._thread.start()
 
     def _start(self, fps: float) -> None:
         from facecast.player.mp4 import write_mp4
@@ -58,9 +88,14 @@ class Mp4Sink:
 
     def write(self, frame) -> None:
         if self._thread is None:
-            self._start(self.fps if self.fps is not None else frame.fps)
+            try:
+                self.sound = bool(frame.state().get("audio"))
+            except Exception:  # noqa: BLE001 - a frame whose state says nothing: no sound
+                self.sound = False
+            fps = self.fps if self.fps is not None else frame.fps
+            self._start_sound(fps) if self.sound else self._start(fps)
         if self._error is None:
-            self._queue.put(frame.image)
+            self._queue.put(("video", frame.image, frame.stream_time) if self.sound else frame.image)
 
     def close(self) -> None:
         from facecast.player.mp4 import VideoWriteError
@@ -117,6 +152,10 @@ class ViewSink:
 
     def write(self, frame) -> None:
         self.view.update(frame.image, frame.state())
+
+    def write_audio(self, chunk) -> None:
+        """Sound (a net/audio.py AudioChunk) for the page's WebAudio (``GET /audio.pcm``)."""
+        self.view.audio(chunk.pcm, chunk.due)
 
     def close(self) -> None:
         if self.owns:

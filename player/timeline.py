@@ -10,8 +10,10 @@ session) re-anchors and output frames continue without a jump in ``k``. A frame
 arriving more than half a frame earlier than the anchor predicts moves the anchor
 earlier (the first frame may have been delayed: a model fetched, a backlog), so
 the delay settles on the fastest path; the display then catches up by showing the
-frames now due at once (it never slows down to a later anchor: the jitter
-buffer and concealment handle late frames).
+frames now due at once. It slows down to a later anchor only when every frame of
+the last ``LATE_RESET_SECONDS`` arrived too late to be shown (a clock moved too early,
+say by a frame whose pts was wrong): it re-anchors at the newest frame, counted in
+``reanchored_late``; shorter lateness is the jitter buffer's and concealment's.
 
 Sampling at ``s``. If the frames on both sides of ``s`` (``floor`` and ``ceil``)
 were decoded, the interpolator fills between them (frame-rate conversion;
@@ -45,6 +47,10 @@ __all__ = ["Timeline", "Sample"]
 _EPS = 1e-6
 
 MAX_PTS_GAP = 250       # frame periods (10 s at 25 fps): a larger pts jump re-anchors
+# Seconds of frames that all arrived after their display time before the display clock is
+# moved later (re-anchored at the newest frame): without it, one frame that moved the clock
+# early (a wrong pts) left every later frame late for the rest of the session.
+LATE_RESET_SECONDS = 2.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,6 +93,8 @@ class Timeline:
         self.last_pts: int | None = None
         self.reanchored = 0
         self.reanchored_gaps = 0       # pts jumps of more than max_gap: the timeline re-anchored
+        self.reanchored_late = 0       # every frame late for LATE_RESET_SECONDS: re-anchored later
+        self._late_since: float | None = None   # arrival of the first of the frames all late since
 
     def set_rate(self, rate: float, out_fps: float | None, jitter_frames: int) -> None:
         self.rate = float(rate)
@@ -101,6 +109,7 @@ class Timeline:
             self.frames.clear()
             self.anchor = None
             self.last_pts = None
+            self._late_since = None
         if self.frames and len(next(iter(self.frames.values()))[0]) != len(vector):
             self.frames.clear()                         # a new header changed n_c mid-session
         if self.anchor is not None and abs(pts - self.stream_time(self.next_index)) > self.max_gap:
@@ -110,8 +119,19 @@ class Timeline:
             self.anchor = None
             self.last_pts = None
             self.reanchored_gaps += 1
+        if self.anchor is not None:
+            a, p0, k0 = self.anchor
+            late = arrival > a + self.delay + (pts - p0) / self.rate
+            if not late:
+                self._late_since = None
+            elif self._late_since is None:
+                self._late_since = arrival
+            elif arrival - self._late_since >= LATE_RESET_SECONDS:
+                self.anchor, self._late_since = None, None
+                self.reanchored_late += 1
         if self.anchor is None:
             self.anchor = (arrival, pts, self.next_index)
+            self._late_since = None
         else:
             if pts < self.stream_time(self.next_index) - self.keep:
                 return                                  # hopelessly late

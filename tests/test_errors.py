@@ -44,6 +44,9 @@ SUBSYSTEM_ERRORS = {
     "facecast.net.receiver": {"ForeignModelError": ("errors.FacecastError", "LookupError"),
                               "ModelPendingError": ("errors.FacecastError", "LookupError")},
     "facecast.net.wire": {"WireError": ("errors.FacecastError", "ValueError")},
+    "facecast.net.audio": {"AudioSourceError": ("errors.FacecastError", "ValueError")},
+    "facecast.model.plate": {"PlateFileError": ("errors.ModelFileError", "errors.ModelError")},
+    "facecast.web.server": {"WebError": ("errors.FacecastError", "OSError")},
     "facecast.player.mp4": {"VideoWriteError": ("errors.FacecastError", "OSError")},
     "facecast.player.liveview": {"LiveViewError": ("errors.FacecastError", "OSError")},
     "facecast.speech.inventory": {"InventoryError": ("errors.FacecastError", "ValueError")},
@@ -60,7 +63,7 @@ SUBSYSTEM_ERRORS = {
 }
 
 # The subsystems: each top-level folder, installed as facecast.<folder>; facecast/ itself too.
-SUBSYSTEMS = ("model", "codec", "corpus", "track", "enrol", "net", "player", "speech", "perceptual",
+SUBSYSTEMS = ("model", "codec", "corpus", "track", "enrol", "net", "web", "player", "speech", "perceptual",
               "evaluation", "cli", "plugins")
 
 BUILTIN_EXCEPTIONS = {name for name, value in vars(builtins).items()

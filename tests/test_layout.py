@@ -17,7 +17,7 @@ import pytest
 
 # Lowest first. A module may import from its own layer and the layers before it.
 LAYERS = ("facecast", "facecast.plugins", "facecast.corpus", "facecast.model", "facecast.codec",
-          "facecast.track", "facecast.enrol", "facecast.net", "facecast.player", "facecast.speech",
+          "facecast.track", "facecast.enrol", "facecast.net", "facecast.web", "facecast.player", "facecast.speech",
           "facecast.perceptual", "facecast.evaluation", "facecast.cli")
 # The entry point of ``python -m facecast`` is the CLI's, though it sits in the root folder.
 PLACED = {"facecast.__main__": "facecast.cli"}

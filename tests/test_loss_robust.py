@@ -429,3 +429,28 @@ def test_fuzz_version_2_packets_raise_only_bitstream_errors(data):
                     assert np.all(np.isfinite(vec(f))) and np.all(np.abs(vec(f)) < 2 ** 40)
             except BitstreamError:
                 pass
+
+
+def test_a_looped_stream_whose_first_intra_packet_is_lost_is_not_guessed_across_the_loop():
+    """`serve --loop` sends a stream file again with a higher pts offset, and the file's seq
+    starts again at 0. When the pass's first (intra) packet is lost, a guess from the last
+    pass's reference (its cadence, its pts) put the next frames most of a pass late: the
+    receiver must see the seq jump and wait for the next intra packet instead."""
+    from facecast.net import wire
+    from facecast.net.receiver import Receiver
+
+    header = plain_header(6)
+    _, _, packets, key = encoded(header, 4, 20, frames_per_packet=1, intra_interval=6)
+    receiver = Receiver(lambda h, info: key)
+    receiver.handle(wire.header_message(7, header.to_bytes(), {"max_delay_ms": 0}, 0), 0.0)
+    shown, counter = [], 0
+    for offset in (0, 20, 40):
+        for p in packets:
+            message = wire.packet_message(counter, 0, [p.data], offset if p.intra else None)
+            if not (offset == 20 and p.pts == 0):             # pass 2's first intra packet lost
+                shown += [(counter, r.frame.pts) for r in receiver.handle(message, 0.0)]
+            counter += 1
+    assert receiver.stats["lost_packets"] == 1
+    assert receiver.stats["seq_discontinuities"] >= 1
+    assert all(pts == sent for sent, pts in shown), [(s, p) for s, p in shown if s != p][:5]
+    assert {sent for sent, _ in shown} >= set(range(26, 60))   # from pass 2's next intra on

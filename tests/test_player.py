@@ -95,6 +95,27 @@ def test_a_new_session_reanchors_without_a_jump_in_output_frames():
     assert tl.due_time() == pytest.approx(5.0 + 3 / 25 + 1 / 25)
 
 
+def test_a_clock_moved_too_early_by_a_wrong_pts_comes_back_after_two_seconds_of_late_frames():
+    """One frame whose pts is 55 frames ahead arrives 'early' and moves the display clock
+    2.2 s earlier; every right frame after it is then late. After LATE_RESET_SECONDS of
+    nothing but late frames the timeline re-anchors, and frames are shown again."""
+    from facecast.player.timeline import LATE_RESET_SECONDS
+
+    tl = _timeline(jitter_frames=3)
+    shown = []
+    for pts in range(300):
+        arrival = pts / 25.0
+        tl.add(1, _frame(pts), 0, arrival)
+        if pts == 50:
+            tl.add(1, _frame(pts + 55), 0, arrival)            # the wrong one
+        while tl.due_time() is not None and tl.due_time() <= arrival + 1e-9:
+            shown.append((arrival, tl.pop()))
+    assert tl.reanchored_late == 1
+    tail = [s for a, s in shown if a > 52 / 25.0 + LATE_RESET_SECONDS + 0.5]
+    assert tail and not any(s.concealed for s in tail)
+    np.testing.assert_allclose(tail[-1].frame.vector, _line(tail[-1].stream_time), atol=1e-9)
+
+
 # ---------------------------------------------------------------- the commands
 
 

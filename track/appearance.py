@@ -20,9 +20,10 @@ import numpy as np
 
 from facecast.model.combined import Model
 from facecast.model.warp import make_reference_frame, sample_frame, triangulate
-from facecast.corpus.reader import Corpus, clip_hash, iter_labelled_frames
+from facecast.corpus.reader import Corpus, iter_labelled_frames
 from facecast.errors import CorpusError, ModelError
 from facecast.files import atomic_write
+from facecast.model.clips import check_training_corpus
 from facecast.track.aam import GrayAppearance, fill_outside, model_appearance, to_gray
 
 OUTLINE = list(range(0, 27))        # iBUG jaw 0-16 and brows 17-26
@@ -125,27 +126,6 @@ def load_appearance(path, model_id: str, grow: float) -> GrayAppearance | None:
                                   float(z["residual"]))
     except (OSError, KeyError, ValueError, ModelError):
         return None
-
-
-def check_training_corpus(model: Model, corpus: Corpus) -> None:
-    """CorpusError unless ``corpus`` holds ``model``'s training clips with the same content.
-
-    The model's ``clip_hashes`` say what each training clip was; a corpus with the
-    same clip names may hold other data (the bootstrap's tracked landmarks and the
-    original ones, or another talker's clips of the same names).
-    """
-    clips = model.meta.get("clips") or []
-    hashes = model.meta.get("clip_hashes")
-    if hashes is None:
-        return                      # a model older than clip hashes: nothing to check against
-    if len(hashes) != len(clips):
-        raise ModelError(f"the model lists {len(clips)} clips but {len(hashes)} clip hashes")
-    wanted = sorted({int(c) for c, _ in model.training_frames}) if model.training_frames is not None \
-        else range(len(clips))
-    for i in wanted:
-        if clip_hash(corpus.clip(clips[i])) != hashes[i]:
-            raise CorpusError(f"{corpus.root}: clip {clips[i]!r} is not the one the model was "
-                              f"built from (its video or landmarks differ)")
 
 
 def store_fitting_appearance(model: Model, model_path, corpus: Corpus, grow: float = GROW,
