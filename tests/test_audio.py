@@ -19,6 +19,7 @@ import av
 import numpy as np
 import pytest
 import zmq
+from facecast.codec.bitstream import uleb128
 from facecast.net import audio, wire
 from facecast.net.batch import Batcher, timed_messages
 from facecast.net.loopback import (
@@ -80,7 +81,7 @@ def test_worked_example_is_the_spec_s():
 def _audio(pts=0, packets=(b"\xfc\x01",), fmt=None, raw_lengths=None, tail=b""):
     msg = bytearray(audio.audio_message(5, 0, pts, packets)[0])
     if fmt is not None:
-        pos = 6 + len(audio.uleb128(pts))
+        pos = 6 + len(uleb128(pts))
         msg[pos] = fmt
     return bytes(msg) + tail
 
