@@ -106,7 +106,9 @@ MODEL_RETRY_S = 1.0              # a HEADER whose model fetch failed is tried ag
 MAX_MODELS_HELD = 2              # models kept loaded (the newest used)
 MAX_BAD_MODELS = 1024            # model ids remembered as bad
 RCVHWM = 1000                    # messages queued in the SUB socket (then libzmq drops)
-MAX_SAMPLES = 100_000            # latencies, sync errors and output samples kept (the newest)
+# Latencies, sync errors and output samples kept (the newest): 10 minutes at 25 fps. At
+# 100,000 the 30-min soak saw the player grow 20 MB/h until they filled (about 67 minutes).
+MAX_SAMPLES = 15_000
 MAX_SESSIONS = 1000              # sessions whose first frame's time is kept
 LOG_INTERVAL_S = 1.0             # at most one model error logged a second (all are counted)
 MAX_AUDIO_PENDING = 512          # audio packets presented whose video frames are not yet shown
