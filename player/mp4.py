@@ -18,6 +18,23 @@ class VideoWriteError(FacecastError, OSError):
     """An output video could not be written."""
 
 
+def _video_stream(container, frame: np.ndarray, fps: float, crf: int):
+    """The H.264 stream of an mp4 whose first frame is ``frame`` (sides made even)."""
+    h, w = frame.shape[:2]
+    stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
+    stream.width, stream.height = w + (w % 2), h + (h % 2)
+    stream.pix_fmt = "yuv420p"
+    stream.options = {"crf": str(crf), "preset": "medium"}
+    return stream
+
+
+def _video_frame(frame: np.ndarray):
+    """An RGB frame as PyAV's, padded by its edge to even sides (yuv420p halves them)."""
+    if frame.shape[0] % 2 or frame.shape[1] % 2:
+        frame = np.pad(frame, ((0, frame.shape[0] % 2), (0, frame.shape[1] % 2), (0, 0)), mode="edge")
+    return av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
+
+
 def write_mp4(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: float = 25.0,
               crf: int = 18) -> int:
     """Encode RGB uint8 frames (h, w, 3) to ``path``; returns the number written.
@@ -34,14 +51,8 @@ def write_mp4(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: float 
             stream = None
             for frame in frames:
                 if stream is None:
-                    h, w = frame.shape[:2]
-                    stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
-                    stream.width, stream.height = w + (w % 2), h + (h % 2)
-                    stream.pix_fmt = "yuv420p"
-                    stream.options = {"crf": str(crf), "preset": "medium"}
-                if frame.shape[0] % 2 or frame.shape[1] % 2:
-                    frame = np.pad(frame, ((0, frame.shape[0] % 2), (0, frame.shape[1] % 2), (0, 0)), mode="edge")
-                video_frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
+                    stream = _video_stream(container, frame, fps, crf)
+                video_frame = _video_frame(frame)
                 for packet in stream.encode(video_frame):
                     container.mux(packet)
                 count += 1
@@ -123,17 +134,11 @@ def write_av_mp4(path: str | os.PathLike, items: Iterable, fps: float = 25.0, cr
                     continue
                 _, frame, stream_time = item
                 if stream is None:
-                    h, w = frame.shape[:2]
-                    stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
-                    stream.width, stream.height = w + (w % 2), h + (h % 2)
-                    stream.pix_fmt = "yuv420p"
-                    stream.options = {"crf": str(crf), "preset": "medium"}
+                    stream = _video_stream(container, frame, fps, crf)
                     audio = container.add_stream("aac", rate=AUDIO_RATE)
                     audio.layout = "mono"
                     audio.bit_rate = AUDIO_KBPS * 1000
-                if frame.shape[0] % 2 or frame.shape[1] % 2:
-                    frame = np.pad(frame, ((0, frame.shape[0] % 2), (0, frame.shape[1] % 2), (0, 0)), mode="edge")
-                video_frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
+                video_frame = _video_frame(frame)
                 for packet in stream.encode(video_frame):
                     container.mux(packet)
                 if np.isfinite(stream_time):

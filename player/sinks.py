@@ -43,9 +43,10 @@ class Mp4Sink:
         if self.sound and self._error is None:
             self._queue.put(("audio", chunk))
 
-    def _start_sound(self, fps: float) -> None:
-        """The thread of an mp4 with sound (player/mp4.py ``write_av_mp4``)."""
-        from facecast.player.mp4 import write_av_mp4
+    def _start(self, fps: float) -> None:
+        """The writer thread: ``write_mp4`` of the queued frames, or, for an mp4 with
+        sound, ``write_av_mp4`` of the queued ("video", ...) and ("audio", ...) items."""
+        from facecast.player.mp4 import write_av_mp4, write_mp4
 
         def items():
             while True:
@@ -56,28 +57,11 @@ class Mp4Sink:
 
         def work():
             try:
-                self.count, self.audio_samples = write_av_mp4(self.path, items(), fps=fps, crf=self.crf)
-            except BaseException as exc:      # reported by close(), in the player's thread
-                self._error = exc
-                while self._queue.get() is not None:
-                    pass
-
-        self._thread = threading.Thread(target=work, name="facecast-mp4", daemon=True)
-        self._thread.start()
-
-    def _start(self, fps: float) -> None:
-        from facecast.player.mp4 import write_mp4
-
-        def frames():
-            while True:
-                item = self._queue.get()
-                if item is None:
-                    return
-                yield item
-
-        def work():
-            try:
-                self.count = write_mp4(self.path, frames(), fps=fps, crf=self.crf)
+                if self.sound:
+                    self.count, self.audio_samples = write_av_mp4(self.path, items(), fps=fps,
+                                                                  crf=self.crf)
+                else:
+                    self.count = write_mp4(self.path, items(), fps=fps, crf=self.crf)
             except BaseException as exc:      # reported by close(), in the player's thread
                 self._error = exc
                 while self._queue.get() is not None:   # drain so write() never blocks forever
@@ -93,7 +77,7 @@ class Mp4Sink:
             except Exception:  # noqa: BLE001 - a frame whose state says nothing: no sound
                 self.sound = False
             fps = self.fps if self.fps is not None else frame.fps
-            self._start_sound(fps) if self.sound else self._start(fps)
+            self._start(fps)
         if self._error is None:
             self._queue.put(("video", frame.image, frame.stream_time) if self.sound else frame.image)
 
