@@ -338,17 +338,6 @@ def test_hostile_plate_arrays_are_refused_naming_them(plated, tmp_path, case, ma
 # ---------------------------------------------------------------- the player
 
 
-class Recorder:
-    def __init__(self):
-        self.frames = []
-
-    def write(self, frame):
-        self.frames.append(frame)
-
-    def close(self):
-        pass
-
-
 def test_the_player_draws_into_the_plate(plated, tmp_path):
     from facecast.net.loopback import encode, moving_params, running, source_of
     from facecast.net.publisher import Publisher
@@ -358,6 +347,8 @@ def test_the_player_draws_into_the_plate(plated, tmp_path):
     plate = plate_of(loaded)
     header, packets = encode(loaded, *moving_params(loaded, 40, seed=5), kbps=4.0, intra_seconds=0.2)
     pub = Publisher(path, "tcp://127.0.0.1:*")
+    from test_outputs import Recorder         # an output that keeps every frame handed to it
+
     recorder = Recorder()
     # No --model: the player fetches the plate model from the model service and loads it.
     player = Player(pub.endpoint, cache_dir=tmp_path / "cache", speed=4.0, jitter_frames=12,
