@@ -20,8 +20,9 @@ Cases (``--cases``, default all):
 * ``grid50``: the 50 clips of labelled-50.txt with exactly its 50 labelled frames
   (those in the held-out tail dropped);
 * ``one_clip``: one GRID clip (bbaf2n), with ``--auto`` and with 20 corpus labels;
-* ``other``: each clip of ../shared/data/other-talkers with ``--auto``; the detector's
-  landmarks of every frame stand for corpus landmarks (GRID s1's are dlib's too);
+* ``other``: each clip of ../shared/data/other-talkers with ``--auto`` and with ``--auto
+  --detect sample``; the detector's landmarks of every frame stand for corpus landmarks
+  (GRID s1's are dlib's too);
 * ``synthetic``: another synthetic talker (tests/test_enrol.py ``write_other_talker``:
   another geometry, size, position and texture), 8 clips of 75 frames at 240x200,
   labelled with its exact landmarks on 50 frames; and with ``--auto``.
@@ -167,21 +168,31 @@ def one_clip_case() -> dict:
 
 
 def other_case() -> dict:
-    """Each other talker with --auto; the references from the detector's landmarks of every
-    frame, which stand for the corpus landmarks GRID s1 has (dlib's too)."""
+    """Each other talker with --auto (the detector on every training frame) and with
+    --auto --detect sample (on 100 frames, the tracker's points training the model); the
+    references from the detector's landmarks of every frame, which stand for the corpus
+    landmarks GRID s1 has (dlib's too)."""
     from facecast.enrol.detect import detect_clip
 
     rows = []
     for video in sorted(OTHER.glob("*.mpg")):
-        folder = BENCH / "other" / video.stem
-        result = run_enrol([video], folder / "talker.fcm", "--auto")
-        recs = recordings_of([video], folder / "talker.work")
         detected, _ = detect_clip(video)       # every frame: the talker's "corpus landmarks"
-        rows.append({"clip": video.stem, "enrol": result,
-                     **compare(result, {video.stem: detected}, recs, folder / "reference")})
+        row = {"clip": video.stem}
+        for how, options in (("all", ()), ("sample", ("--detect", "sample"))):
+            folder = BENCH / "other" / (video.stem if how == "all" else f"{video.stem}-sample")
+            result = run_enrol([video], folder / "talker.fcm", "--auto", *options)
+            recs = recordings_of([video], folder / "talker.work")
+            row[how] = {"enrol": result,
+                        **compare(result, {video.stem: detected}, recs, folder / "reference")}
+        rows.append(row)
     keys = ("held_out_psnr_db", "held_out_mouth_psnr_db", "held_out_eyes_psnr_db", "seconds")
-    summary = {k: median([r["enrol"][k] for r in rows]) for k in keys}
-    summary["held_out_nme_vs_detector"] = median([r["held_out_nme"] for r in rows])
+    summary = {}
+    for how in ("all", "sample"):
+        summary[how] = {k: median([r[how]["enrol"][k] for r in rows]) for k in keys}
+        summary[how]["held_out_nme_vs_detector"] = median([r[how]["held_out_nme"] for r in rows])
+        summary[how]["psnr_on_detector_landmarks_db"] = median(
+            [r[how]["enrolled_on_corpus_landmarks"]["psnr_db"] for r in rows])
+        summary[how]["lost_frames"] = sum(r[how]["enrol"]["lost_frames"] for r in rows)
     return {"clips": rows, "median": summary}
 
 

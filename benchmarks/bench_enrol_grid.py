@@ -10,6 +10,9 @@ the rusage of that child and everything it waited for). In one run:
   dlib's, so this is agreement);
 * ``auto``: ``facecast enrol VIDEOS --auto``, VIDEOS a folder of links to those
   videos only (no landmarks anywhere near them): wall time, CPU time, peak memory;
+* ``auto_sample``: the same with ``--detect sample`` (the detector on 100 frames only,
+  the model trained on the tracker's points: ``--auto`` before the detector ran on
+  every training frame);
 * ``labels``: ``facecast enrol VIDEOS --labels L``, ``L`` a labels folder
   (``enrol.labels.write_labels``) of the corpus landmarks of the labelled-50.txt frames
   that lie in those clips (the paper's way: its hand labels stand in for these);
@@ -28,6 +31,7 @@ the rusage of that child and everything it waited for). In one run:
   model is used, PSNR with the tracked landmarks beside the corpus landmarks'.
 
     python benchmarks/bench_enrol_grid.py [--clips 100] [--steps landmarks auto labels build eval]
+        [--models auto corpus_all ...]     # the models eval, equal_t and track measure
 
 Each step's JSON is kept in out/bench/enrol_grid/<step>.json; ``--steps`` runs some
 again and the report is assembled from all that exist (so ``eval`` alone re-measures the
@@ -53,7 +57,8 @@ import numpy as np
 from _common import CORPUS, OUT, need_corpus
 
 BENCH = OUT / "enrol_grid"
-STEPS = ("landmarks", "auto", "labels", "build", "eval", "equal_t", "track")
+STEPS = ("landmarks", "auto", "auto_sample", "labels", "build", "eval", "equal_t", "track")
+ENROLMENTS = {"auto": ["--auto"], "auto_sample": ["--auto", "--detect", "sample"]}
 TRACK_CLIPS = 20             # held-out clips the "track" step follows from the detector
 EYE_CORNERS = (36, 45)
 TARGET_AUTO_DB = 0.5         # the issue's targets: enrolled within this of the corpus model
@@ -197,7 +202,7 @@ def step_landmarks(names: list[str]) -> dict:
 
 def step_enrol(how: str) -> dict:
     folder = fresh(BENCH / how)
-    options = ["--auto"] if how == "auto" else ["--labels", BENCH / "inputs" / "labels50"]
+    options = ENROLMENTS.get(how) or ["--labels", BENCH / "inputs" / "labels50"]
     done = run(["enrol", BENCH / "inputs" / "videos" / "video", "-o", folder / "talker.fcm",
                 *options, "--json", "-q"], BENCH / "logs" / f"{how}.log")
     return {**done, "seconds": done["wall_s"]}
@@ -219,19 +224,24 @@ def step_build(n: int) -> dict:
 
 
 def models() -> dict[str, Path]:
-    return {"auto": BENCH / "auto" / "talker.fcm", "labels": BENCH / "labels" / "talker.fcm",
+    return {"auto": BENCH / "auto" / "talker.fcm",
+            "auto_sample": BENCH / "auto_sample" / "talker.fcm",
+            "labels": BENCH / "labels" / "talker.fcm",
             "corpus_all": BENCH / "build" / "corpus_all.fcm",
             "corpus_train": BENCH / "build" / "corpus_train.fcm"}
 
 
-def step_eval() -> dict:
-    out = {}
+def step_eval(names) -> dict:
+    """eval reconstruct of ``names`` (all models if None), kept beside the earlier rows."""
+    out = {k: v for k, v in (load("eval") or {}).items() if isinstance(v, dict)}
     for name, path in models().items():
+        if names is not None and name not in names:
+            continue
         if not path.is_file():
             print(f"eval: {path} missing, skipped", file=sys.stderr)
             continue
         out[name] = eval_row(path, name)
-    out["seconds"] = sum(v["wall_s"] for v in out.values())
+    out["seconds"] = sum(v["wall_s"] for k, v in out.items() if names is None or k in names)
     return out
 
 
@@ -261,9 +271,9 @@ def step_equal_t() -> dict:
     return out
 
 
-def step_track() -> dict:
-    out = {}
-    for name in ("auto", "labels", "corpus_all"):
+def step_track(names) -> dict:
+    out = {k: v for k, v in (load("track") or {}).items() if isinstance(v, dict)}
+    for name in names or ("auto", "auto_sample", "labels", "corpus_all"):
         done = run(["eval", "track", models()[name], BENCH / "inputs" / "held", "--clips",
                     TRACK_CLIPS, "--json", "-q"], BENCH / "logs" / f"track_{name}.log")
         out[name] = done["json"] | {"wall_s": done["wall_s"]}
@@ -294,12 +304,13 @@ def report(setup: dict) -> dict:
                 rows[name] = {"face_db": r["psnr_db"], "mouth_db": r["mouth_psnr_db"],
                               "eyes_db": r["eyes_psnr_db"], "t": r["t_combined"],
                               "frames": r["frames"], "minus_corpus_all_db": round(r["psnr_db"] - base, 3)}
-        for how, target in (("auto", TARGET_AUTO_DB), ("labels", TARGET_LABELS_DB)):
+        for how, target in (("auto", TARGET_AUTO_DB), ("auto_sample", TARGET_AUTO_DB),
+                            ("labels", TARGET_LABELS_DB)):
             if how in rows:
                 rows[how]["target_db"] = -target
                 rows[how]["met"] = rows[how]["minus_corpus_all_db"] >= -target
         rep["held_out_clips_101_200"] = rows
-    for how in ("auto", "labels"):
+    for how in ("auto", "auto_sample", "labels"):
         s = steps[how]
         if s:
             j = s["json"]
@@ -308,6 +319,7 @@ def report(setup: dict) -> dict:
                 "load_avg": [s["load_avg_before"], s["load_avg_after"]],
                 **{k: j.get(k) for k in ("frames", "frames_used", "lost_frames", "held_out_frames",
                                          "labels_given", "labelled_frames", "detector_frames",
+                                         "detected_training_frames",
                                          "t_combined", "model_bytes", "held_out_psnr_db",
                                          "held_out_mouth_psnr_db", "held_out_eyes_psnr_db",
                                          "step_seconds")}}
@@ -334,6 +346,9 @@ def main() -> int:
     p.add_argument("--clips", type=int, default=100, help="training clips (and held-out clips)")
     p.add_argument("--steps", nargs="*", choices=STEPS, default=list(STEPS),
                    help="steps to run (again); the report uses every step's saved JSON")
+    p.add_argument("--models", nargs="*", choices=("auto", "auto_sample", "labels", "corpus_all",
+                                                    "corpus_train"), default=None,
+                   help="the models eval and track measure (default all); rows of others kept")
     p.add_argument("--out", type=Path, default=BENCH, help=f"folder of the run (default {BENCH})")
     args = p.parse_args()
     BENCH = args.out.resolve()
@@ -343,16 +358,16 @@ def main() -> int:
     for step in args.steps:
         if step == "landmarks":
             save(step, step_landmarks(train))
-        elif step in ("auto", "labels"):
+        elif step in ("auto", "auto_sample", "labels"):
             save(step, step_enrol(step))
         elif step == "build":
             save(step, step_build(args.clips))
         elif step == "eval":
-            save(step, step_eval())
+            save(step, step_eval(args.models))
         elif step == "equal_t":
             save(step, step_equal_t())
         else:
-            save(step, step_track())
+            save(step, step_track(args.models))
     rep = report(setup)
     (BENCH / "report.json").write_text(json.dumps(rep, indent=1) + "\n")
     print(json.dumps(rep, indent=1))

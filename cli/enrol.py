@@ -7,6 +7,10 @@ import time
 from facecast.cli.args import emit, fraction, positive_int
 from facecast.cli.batch import SCHEDULER_HELP, scheduler_client
 
+# Here, not imported from enrol.pipeline: the parser is built for every command, and the
+# pipeline's imports (the model, the tracker) are not needed to print --help.
+DETECT_MODES = ("all", "sample")
+
 
 def held_out_report(model_path, held_out_root, prefix: str = "", progress: bool = False,
                     client=None) -> dict:
@@ -34,7 +38,7 @@ def run_enrol(args, detect_clip=None) -> dict:
         done = enrol(args.videos, args.output, labels=args.labels, auto=args.auto, work=args.work,
                      segments=args.segments, compact=args.compact, variance=args.variance,
                      threshold=args.threshold, auto_frames=args.auto_frames,
-                     detect_clip=detect_clip, progress=progress, client=client)
+                     detect=args.detect, detect_clip=detect_clip, progress=progress, client=client)
         result = done.summary()
         if done.held_out_frames > done.held_out_lost:
             result.update(held_out_report(done.model, done.held_out, progress=progress,
@@ -64,8 +68,7 @@ def add_commands(sub) -> None:
     p.add_argument("-o", "--output", required=True, help="the full model to write (TALKER.fcm)")
     how = p.add_mutually_exclusive_group(required=True)
     how.add_argument("--auto", action="store_true",
-                     help="label frames with the landmark detector (--auto-frames frames spread "
-                          "over the training part; needs facecast[landmarks])")
+                     help="landmarks from the detector (--detect; needs facecast[landmarks])")
     how.add_argument("--labels", default=None, metavar="FOLDER",
                      help="a labels folder (facecast label), or its labelled.txt")
     p.add_argument("--segments", default=None, metavar="NAME",
@@ -78,9 +81,13 @@ def add_commands(sub) -> None:
                    help="fraction of the variance every model keeps (default 0.95)")
     p.add_argument("--threshold", type=fraction, default=0.5,
                    help="fit quality below which a tracked frame is lost (default 0.5)")
+    p.add_argument("--detect", choices=DETECT_MODES, default="all",
+                   help="with --auto: the detector on every training frame, its points train "
+                        "the model (all, the default), or on --auto-frames frames only, the "
+                        "tracker's points train it (sample: a quarter of the time)")
     p.add_argument("--auto-frames", type=positive_int, default=None,
-                   help="frames the detector tries with --auto (default 100, "
-                        "enrol.pipeline.AUTO_FRAMES)")
+                   help="frames of the detector's that start the bootstrap (with --detect "
+                        "sample: the frames it tries; default 100, enrol.pipeline.AUTO_FRAMES)")
     p.add_argument("--scheduler", default=None, metavar="local[:N]|ADDRESS",
                    help="track each recording as a task and build out of core on Dask "
                         "(the textures in --work): " + SCHEDULER_HELP)

@@ -16,21 +16,18 @@ this process writes the files and the state.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
 from facecast.corpus.reader import iter_video
-from facecast.enrol.enrol_inputs import Recording, save_npy, video_signature
+from facecast.enrol.enrol_inputs import Recording
+from facecast.enrol.recording_cache import RecordingCache
 from facecast.model.combined import Model
 from facecast.model.engine import in_order
 from facecast.track.aam import FittingModel
 from facecast.track.tracker import Tracker
 
-from facecast.files import write_text
 from facecast.progress import Progress
-
-STATE_FILE = "state.json"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,31 +41,6 @@ class TrackedRecording:
     @property
     def lost(self) -> np.ndarray:
         return ~np.isfinite(self.landmarks).all(axis=(1, 2))
-
-
-def _read_state(path: Path, key: dict) -> dict:
-    """The finished recordings of an earlier run with the same model and threshold."""
-    try:
-        state = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return {}
-    if not isinstance(state, dict) or state.get("key") != key or not isinstance(state.get("clips"), dict):
-        return {}
-    return state["clips"]
-
-
-def _resumed(folder: Path, rec: Recording, entry) -> np.ndarray | None:
-    """The tracked landmarks an earlier run left for ``rec``, if they are still its own."""
-    if not isinstance(entry, dict) or {k: entry.get(k) for k in ("video", "size", "mtime_ns")} != \
-            video_signature(rec.video):
-        return None
-    try:
-        rows = np.load(folder / f"{rec.name}.npy", allow_pickle=False)
-    except (OSError, ValueError):
-        return None
-    if rows.ndim != 3 or rows.shape[1:] != (68, 2) or len(rows) != entry.get("frames"):
-        return None
-    return rows.astype(np.float32)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,10 +74,9 @@ def track_recordings(model: Model, fitting: FittingModel, recordings: list[Recor
 
     ``starts`` maps a clip to the landmarks of its first frame, where they are known.
     ``client``: a ``distributed.Client`` to track the recordings on, one task each."""
-    folder.mkdir(parents=True, exist_ok=True)
-    key = {"labelled_model_id": model.model_id, "threshold": threshold}
-    done = _read_state(folder / STATE_FILE, key)
-    earlier = {rec.name: _resumed(folder, rec, done.get(rec.name)) for rec in recordings}
+    cache = RecordingCache(folder, {"labelled_model_id": model.model_id, "threshold": threshold},
+                           {"": (model.n_landmarks, 2)})
+    earlier = {rec.name: (cache.get(rec) or [None])[0] for rec in recordings}
     todo = [rec for rec in recordings if earlier[rec.name] is None]
     bar = Progress("tracking every frame", total=sum(r.frames for r in recordings), enabled=progress)
     # One process moves the bar frame by frame; a cluster's tasks, recording by recording.
@@ -117,9 +88,7 @@ def track_recordings(model: Model, fitting: FittingModel, recordings: list[Recor
         resumed = rows is not None
         if rows is None:
             rows = next(tracked)
-            save_npy(folder / f"{rec.name}.npy", rows)
-            done[rec.name] = dict(video_signature(rec.video), frames=len(rows))
-            write_text(folder / STATE_FILE, json.dumps({"key": key, "clips": done}, indent=1) + "\n")
+            cache.put(rec, [rows])
         if resumed or client is not None:
             bar.update(len(rows))
         # The frames decoded are the recording's frames, whatever its container declared.

@@ -5,17 +5,21 @@ The steps, each reusing the function that does it elsewhere:
 1. the videos (``enrol_inputs``): found, their frames counted, the last 10 % of the
    timeline held out (``enrol_inputs`` says exactly how, and why);
 2. labelled frames: the labels given (a labels folder, ``enrol.labels``), or, with
-   ``auto``, the landmark detector (``enrol.detect``) on ``AUTO_FRAMES`` frames spread
-   evenly over the training part of the timeline, keeping the confident detections
-   (written to ``WORK/auto-labels``, a labels folder ``facecast label`` can correct);
-   labels in the held-out tail are dropped;
+   ``auto``, the landmark detector (``enrol.detect``): on every training frame
+   (``detect="all"``, ``enrol_detect`` says why), ``AUTO_FRAMES`` of its confident
+   detections spread evenly over them being the labels; or (``detect="sample"``) only on
+   ``AUTO_FRAMES`` frames spread evenly over the training part of the timeline, its
+   confident detections there the labels. They are written to ``WORK/auto-labels``, a
+   labels folder ``facecast label`` can correct; labels in the held-out tail are dropped;
 3. the model of the labelled frames (``model.build.build_model`` with ``frames``) and
    its fitting appearance, in ``WORK/labelled``;
 4. bootstrap tracking of every frame (``enrol_track``, resumable per recording);
-5. the tracked training frames as a corpus, ``WORK/train`` (held-out and lost frames
-   NaN), and the held-out frames as another, ``WORK/held-out``;
-6. the full model of ``WORK/train`` (``OUTPUT``, with its fitting appearance beside
-   it), and optionally a segment model (``OUTPUT`` with ``.mam`` before its suffix)
+5. the training frames as a corpus, ``WORK/train`` (held-out and lost frames NaN): the
+   tracked points, or with ``detect="all"`` the detector's wherever it was sure (and the
+   tracked ones as ``WORK/train-tracked``, which the fitting appearance learns:
+   ``write_split_corpora`` says why); the tracked held-out frames as ``WORK/held-out``;
+6. the full model of ``WORK/train`` (``OUTPUT``, with the tracker's fitting appearance
+   beside it), and optionally a segment model (``OUTPUT`` with ``.mam`` before its suffix)
    and the codec model (``.codec``, ``model.compact``).
 
 With a Dask client (``--scheduler``) step 4 tracks each recording as a task and step 6's
@@ -36,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 from facecast.corpus.reader import open_corpus
+from facecast.enrol.enrol_detect import Detections, detect_recordings, sampled_labels, training_rows
 from facecast.enrol.enrol_inputs import (
     Recording,
     count_recordings,
@@ -66,6 +71,9 @@ AUTO_MIN_CONFIDENCE = 0.0
 # The fewest labelled (or tracked) training frames a model is built from: below this
 # the small model cannot span even the mouth's opening, a blink and a turn of the head.
 MIN_LABELLED = 5
+# Where --auto runs the detector: "all" training frames (the default: its points train the
+# model) or a "sample" of AUTO_FRAMES (a quarter of the time; the tracker's points train it).
+DETECT_MODES = ("all", "sample")
 
 Labels = dict[tuple[str, int], np.ndarray]
 
@@ -78,6 +86,7 @@ class Enrolment:
     labels_source: str                      # the labels folder, or "auto"
     labels_given: int                       # labels read, or confident detections
     labels_sampled: int                     # frames the detector ran on (0 without auto)
+    detected_frames: int                    # training frames whose points are the detector's
     labelled_frames: int                    # those of them in the training part: the small model's
     labelled_model: Path
     lost: tuple[int, ...]                   # frames lost in tracking, per recording
@@ -117,6 +126,7 @@ class Enrolment:
         }
         if self.labels_sampled:
             out["detector_frames"] = self.labels_sampled
+            out["detected_training_frames"] = self.detected_frames
         if self.segment_model is not None:
             out.update(segment_model=str(self.segment_model),
                        segment_model_bytes=self.segment_model.stat().st_size)
@@ -163,7 +173,8 @@ def sample_frames(recordings: list[Recording], count: int) -> list[tuple[str, in
 def detected_labels(recordings: list[Recording], count: int, detect_clip=None,
                     min_confidence: float = AUTO_MIN_CONFIDENCE,
                     progress: bool = True) -> tuple[Labels, int]:
-    """(labels, frames tried): the detector's confident landmarks on ``sample_frames``."""
+    """(labels, frames tried): the detector's confident landmarks on ``sample_frames``
+    (``detect="sample"``: the detector runs on those frames only)."""
     if detect_clip is None:
         from facecast.enrol import detect  # dlib: the facecast[landmarks] extra
         detect_clip = detect.detect_clip
@@ -235,15 +246,40 @@ def split_rows(landmarks: np.ndarray, rec: Recording, held_out: bool) -> np.ndar
     return rows
 
 
-def write_split_corpora(work: Path, tracked: list[TrackedRecording]) -> tuple[Path, Path]:
-    """``WORK/train`` (tracked training frames) and ``WORK/held-out`` (tracked held-out frames)."""
+@dataclass(frozen=True)
+class SplitCorpora:
+    """The corpora enrol writes from the tracked (and detected) landmarks."""
+
+    train: Path          # the training frames the full model learns
+    held_out: Path       # the tracked held-out frames, scored
+    fitting: Path        # the training frames the tracker's fitting appearance learns
+    from_detector: int   # training frames of ``train`` whose points are the detector's
+
+
+def write_split_corpora(work: Path, tracked: list[TrackedRecording], detections: Detections,
+                        min_confidence: float) -> SplitCorpora:
+    """``WORK/train``: the training frames' points, the detector's where it was sure (with
+    ``detections``), else the tracker's; ``WORK/held-out``: the tracked held-out frames.
+
+    With detections, the fitting appearance learns the tracked points instead
+    (``WORK/train-tracked``): a gray appearance learnt on a detector's points holds that
+    detector's misregistration among its modes, and the fit, which projects them out, then
+    slides off the face (GRID: 3 of 20 new clips lost from the first frame; learnt on the
+    tracked points of the same frames, none, and the tracker's points nearer the corpus's)."""
     rows = {t.recording.name: t.landmarks for t in tracked}
-    train, held = work / "train", work / "held-out"
-    write_corpus(train, [t.recording for t in tracked if t.recording.train],
-                 lambda rec: split_rows(rows[rec.name], rec, False))
+    train_rows, from_detector = {}, 0
+    for t in tracked:
+        train_rows[t.recording.name], n = training_rows(t.landmarks, t.recording.name, detections,
+                                                        min_confidence)
+        from_detector += n
+    training = [t.recording for t in tracked if t.recording.train]
+    train, held, fitting = work / "train", work / "held-out", work / "train-tracked"
+    write_corpus(train, training, lambda rec: split_rows(train_rows[rec.name], rec, False))
     write_corpus(held, [t.recording for t in tracked if t.recording.held_out],
                  lambda rec: split_rows(rows[rec.name], rec, True))
-    return train, held
+    if detections:
+        write_corpus(fitting, training, lambda rec: split_rows(rows[rec.name], rec, False))
+    return SplitCorpora(train, held, fitting if detections else train, from_detector)
 
 
 def _videos(videos) -> str:
@@ -252,9 +288,11 @@ def _videos(videos) -> str:
     return f"{videos[0]}" + (f" and {more} more video{'s' if more > 1 else ''}" if more else "")
 
 
-def _check_tracked(tracked: list[TrackedRecording]) -> None:
+def _check_tracked(tracked: list[TrackedRecording], detections: Detections) -> None:
     """A clear error when the face was (almost) never found: nothing to build a model of."""
     found = sum(int((~t.lost[:t.recording.train]).sum()) for t in tracked)
+    found = max(found, sum(int(np.isfinite(points).all(axis=(1, 2)).sum())
+                           for points, _ in detections.values()))
     if found < MIN_LABELLED:
         total = sum(t.recording.train for t in tracked)
         raise CorpusError(f"the face was never found: tracking kept {found} of the {total} "
@@ -274,11 +312,12 @@ def _build_runner(client):
 def enrol(inputs, output, labels=None, auto: bool = False, work=None, segments: str | None = None,
           compact: bool = False, variance: float = 0.95, threshold: float = DEFAULT_THRESHOLD,
           auto_frames: int | None = None, min_confidence: float = AUTO_MIN_CONFIDENCE,
-          detect_clip=None, progress: bool = True, client=None) -> Enrolment:
+          detect: str = "all", detect_clip=None, progress: bool = True, client=None) -> Enrolment:
     """Enrol a talker from ``inputs`` (videos and folders of them) into the model ``output``.
 
     ``labels``: a labels folder (or its labelled.txt), or ``auto``: the detector
-    (``detect_clip``, default ``facecast.enrol.detect.detect_clip``). ``work``: the
+    (``detect_clip``, default ``facecast.enrol.detect.detect_clip``) on ``detect``
+    ("all" training frames or a "sample", ``DETECT_MODES``). ``work``: the
     working folder (default ``output`` with suffix ``.work``), kept for resuming and
     for inspection. ``segments``: also build this segment model (``"mam"``).
     ``compact``: also write the codec model of the full model. ``client``: a
@@ -286,6 +325,8 @@ def enrol(inputs, output, labels=None, auto: bool = False, work=None, segments: 
     """
     if (labels is None) == (not auto):
         raise ModelError("enrol: give either labels (a labels folder) or auto (the detector)")
+    if detect not in DETECT_MODES:
+        raise ModelError(f"enrol: detect {detect!r}: expected one of {', '.join(DETECT_MODES)}")
     output = Path(output)
     work = Path(work) if work is not None else output.with_suffix(".work")
     seconds: dict[str, float] = {}
@@ -301,11 +342,17 @@ def enrol(inputs, output, labels=None, auto: bool = False, work=None, segments: 
     recordings = split_recordings(count_recordings(videos, work, progress))
     lap("count")
 
-    sampled = 0
-    if auto:
+    sampled, detections = 0, {}
+    if auto and detect == "all":
+        _say(progress, "detecting the face on every frame of the training part")
+        detections = detect_recordings(recordings, work / "detected", detect_clip, progress)
+        found = sampled_labels(detections, auto_frames or AUTO_FRAMES, min_confidence)
+        sampled = sum(r.train for r in recordings)
+    elif auto:
         _say(progress, "detecting the face on frames of the training part")
         found, sampled = detected_labels(recordings, auto_frames or AUTO_FRAMES, detect_clip,
                                          min_confidence, progress)
+    if auto:
         if not found:
             raise CorpusError(f"a face was never found: the detector found none in the {sampled} "
                               f"frames it tried of {_videos(videos)}")
@@ -324,18 +371,18 @@ def enrol(inputs, output, labels=None, auto: bool = False, work=None, segments: 
     starts = {clip: points for (clip, i), points in used.items() if i == 0}
     tracked = list(track_recordings(small, fitting, recordings, work / "tracked", starts,
                                     threshold, progress, client))
-    _check_tracked(tracked)
-    train_root, held_root = write_split_corpora(work, tracked)
+    _check_tracked(tracked, detections)
+    split = write_split_corpora(work, tracked, detections, min_confidence)
     lap("track")
 
     _say(progress, "the full model of the tracked training frames")
-    train_corpus = open_corpus(train_root)
+    train_corpus = open_corpus(split.train)
     # On a cluster the textures go to WORK, which the workers share; here, where they did.
     runner, scratch = _build_runner(client), work if client is not None else None
     full, report = build_model(train_corpus, variance=variance, progress=progress,
                                runner=runner, scratch=scratch)
     full = replace(full, model_id=save_model(full, output))
-    store_fitting_appearance(full, output, train_corpus, progress=progress)
+    store_fitting_appearance(full, output, open_corpus(split.fitting), progress=progress)
     lap("build")
 
     segment_path = codec_path = None
@@ -353,10 +400,11 @@ def enrol(inputs, output, labels=None, auto: bool = False, work=None, segments: 
 
     return Enrolment(
         recordings=tuple(t.recording for t in tracked), labels_source=source,
-        labels_given=len(found), labels_sampled=sampled, labelled_frames=len(used),
+        labels_given=len(found), labels_sampled=sampled, detected_frames=split.from_detector,
+        labelled_frames=len(used),
         labelled_model=work / "labelled" / "labelled.fcm",
         lost=tuple(int(t.lost.sum()) for t in tracked),
         held_out_lost=sum(int(t.lost[t.recording.train:].sum()) for t in tracked),
         resumed=sum(t.resumed for t in tracked), model=output, model_id=full.model_id,
-        frames_used=report.frames_used, t_combined=full.t_combined, work=work, held_out=held_root,
+        frames_used=report.frames_used, t_combined=full.t_combined, work=work, held_out=split.held_out,
         segment_model=segment_path, codec_model=codec_path, seconds=seconds)

@@ -205,7 +205,7 @@ def test_auto_enrols_another_talker_from_detections(tmp_path, monkeypatch):
     asked: list = []
     monkeypatch.setattr("facecast.enrol.detect.detect_clip", fake_detector(truth, asked))
     result = enrol_json(tmp_path / "videos", "-o", tmp_path / "other.fcm", "--auto",
-                        "--auto-frames", 40)
+                        "--detect", "sample", "--auto-frames", 40)
     # 40 frames spread over the 81 of the training part, none from the held-out tail
     assert len(asked) == result["detector_frames"] == result["labelled_frames"] == 40
     assert all(i < 21 for clip, i in asked if clip == "other2")
@@ -216,6 +216,61 @@ def test_auto_enrols_another_talker_from_detections(tmp_path, monkeypatch):
     assert result["held_out_psnr_db"] > 28
     # the detections are kept as a labels folder, for correcting by hand
     assert (tmp_path / "other.work" / "auto-labels" / "labelled.txt").is_file()
+
+
+def missing_every(detect_clip, k: int):
+    """``detect_clip`` that finds no face in every ``k``-th frame."""
+    def detect(video, frames=None, face=None, progress=False):
+        points, confidence = detect_clip(video, frames=frames, face=face, progress=progress)
+        points[::k], confidence[::k] = np.nan, np.nan
+        return points, confidence
+    return detect
+
+
+def test_auto_trains_on_the_detector_on_every_training_frame_and_the_tracker_fills_its_misses(
+        tmp_path, monkeypatch):
+    truth = write_other_talker(tmp_path / "videos")
+    asked: list = []
+    monkeypatch.setattr("facecast.enrol.detect.detect_clip",
+                        missing_every(fake_detector(truth, asked, noise=0.7), 7))
+    monkeypatch.setattr("facecast.enrol.detect.detector_version", lambda: "fake 1")
+    result = enrol_json(tmp_path / "videos", "-o", tmp_path / "other.fcm", "--auto",
+                        "--auto-frames", 20)
+    work = tmp_path / "other.work"
+    train = {rec.name: rec.train for rec in split_recordings(
+        [(clip, Path(clip), len(g)) for clip, g in sorted(truth.items())])}
+    # every training frame searched, none of the held-out tail
+    assert sorted(asked) == sorted((clip, i) for clip, n in train.items() for i in range(n))
+    assert result["detector_frames"] == sum(train.values()) == 81
+    missed = sum(len(range(0, n, 7)) for n in train.values())
+    assert result["detected_training_frames"] == 81 - missed
+    assert result["labelled_frames"] == 20 and result["lost_frames"] == 0
+    for clip, n in train.items():
+        rows = np.load(work / "train" / "landmarks" / f"{clip}.npy")
+        detected = np.load(work / "detected" / f"{clip}.npy")
+        tracked = np.load(work / "tracked" / f"{clip}.npy")
+        found = np.isfinite(detected).all(axis=(1, 2))
+        # the detector's points where it found the face, the tracker's where it did not
+        assert found[:n].sum() == n - len(range(0, n, 7))
+        np.testing.assert_array_equal(rows[:n][found[:n]], detected[:n][found[:n]])
+        np.testing.assert_array_equal(rows[:n][~found[:n]], tracked[:n][~found[:n]])
+        assert np.isnan(rows[n:]).all()
+        np.testing.assert_array_equal(
+            np.load(work / "train-tracked" / "landmarks" / f"{clip}.npy")[:n], tracked[:n])
+    # the tracker's fitting appearance learnt the tracked points, not the detector's
+    from facecast.track.appearance import GROW, appearance_path, corpus_appearance, load_appearance
+    model = load_model(tmp_path / "other.fcm")
+    stored = load_appearance(appearance_path(tmp_path / "other.fcm"), model.model_id, GROW)
+    of_tracked = corpus_appearance(model, open_corpus(work / "train-tracked"))
+    of_detected = corpus_appearance(model, open_corpus(work / "train"))
+    np.testing.assert_allclose(stored.mean, of_tracked.mean, atol=1e-4)
+    assert np.abs(stored.mean - of_detected.mean).max() > 1e-2
+    assert result["held_out_psnr_db"] > 28
+    # a second run reads the detections back: the detector is not run again
+    asked.clear()
+    again = enrol_json(tmp_path / "videos", "-o", tmp_path / "other.fcm", "--auto",
+                       "--auto-frames", 20)
+    assert asked == [] and again["model_id"] == result["model_id"]
 
 
 # --------------------------------------------------------------------------- errors
@@ -290,3 +345,10 @@ def test_auto_with_the_real_detector_on_one_grid_clip(tmp_path):
     tracked = np.load(tmp_path / "s1.work" / "tracked" / "bbaf2n.npy")
     corpus = read_landmarks(clip)           # dlib's own landmarks, so only roughly the truth
     assert np.mean([nme(t, g) for t, g in zip(tracked, corpus)]) < 0.03
+
+
+def test_the_cli_offers_the_pipelines_detect_modes():
+    from facecast.cli import enrol as cli_enrol
+    from facecast.enrol import pipeline
+
+    assert cli_enrol.DETECT_MODES == pipeline.DETECT_MODES
