@@ -29,7 +29,7 @@ Cases (``--cases``, default all):
 
     python benchmarks/bench_enrol.py [--cases grid one_clip other synthetic] [--clips 20]
 
-JSON to stdout and out/bench/enrol/enrol.json.
+JSON to stdout and out/bench/enrol/enrol.json (the cases not run keep their last rows).
 """
 
 from __future__ import annotations
@@ -237,7 +237,10 @@ def main() -> int:
             report[case] = synthetic_case()
         print(f"{case}: done", file=sys.stderr)
     BENCH.mkdir(parents=True, exist_ok=True)
-    (BENCH / "enrol.json").write_text(json.dumps(report, indent=1) + "\n")
+    # the cases not run this time keep their last rows
+    path = BENCH / "enrol.json"
+    kept = json.loads(path.read_text()) if path.is_file() else {}
+    path.write_text(json.dumps(kept | report, indent=1) + "\n")
     print(json.dumps(report, indent=1))
     return 0
 
