@@ -11,6 +11,12 @@ import argparse
 import json
 import math
 
+from facecast.errors import FacecastError
+
+
+class UsageError(FacecastError, ValueError):
+    """Arguments that do not go together (each alone is well formed)."""
+
 
 def positive_int(text: str) -> int:
     try:

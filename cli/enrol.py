@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from facecast.cli.args import emit, fraction, positive_int
+from facecast.cli.args import UsageError, emit, fraction, positive_int
 from facecast.cli.batch import SCHEDULER_HELP, scheduler_client
 
 # Here, not imported from enrol.pipeline: the parser is built for every command, and the
@@ -38,7 +38,7 @@ def run_enrol(args, detect_clip=None) -> dict:
         done = enrol(args.videos, args.output, labels=args.labels, auto=args.auto, work=args.work,
                      segments=args.segments, compact=args.compact, variance=args.variance,
                      threshold=args.threshold, auto_frames=args.auto_frames,
-                     detect=args.detect, detect_clip=detect_clip, progress=progress, client=client)
+                     detect=args.detect or "all", detect_clip=detect_clip, progress=progress, client=client)
         result = done.summary()
         if done.held_out_frames > done.held_out_lost:
             result.update(held_out_report(done.model, done.held_out, progress=progress,
@@ -54,6 +54,9 @@ def run_enrol(args, detect_clip=None) -> dict:
 
 
 def cmd_enrol(args) -> int:
+    if args.detect is not None and not args.auto:
+        raise UsageError("enrol: --detect goes with --auto (it says where the detector runs), "
+                         "not with --labels")
     emit(run_enrol(args), args.json)
     return 0
 
@@ -81,7 +84,7 @@ def add_commands(sub) -> None:
                    help="fraction of the variance every model keeps (default 0.95)")
     p.add_argument("--threshold", type=fraction, default=0.5,
                    help="fit quality below which a tracked frame is lost (default 0.5)")
-    p.add_argument("--detect", choices=DETECT_MODES, default="all",
+    p.add_argument("--detect", choices=DETECT_MODES, default=None,
                    help="with --auto: the detector on every training frame, its points train "
                         "the model (all, the default), or on --auto-frames frames only, the "
                         "tracker's points train it (sample: a quarter of the time)")

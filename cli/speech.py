@@ -6,12 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from facecast.cli.args import emit, number_in, positive_int
-from facecast.errors import FacecastError
-
-
-class UsageError(FacecastError, ValueError):
-    """Arguments that do not go together."""
+from facecast.cli.args import UsageError, emit, number_in, positive_int
 
 
 CACHE = "out/speech/cache"

@@ -326,6 +326,13 @@ def test_labels_or_auto_is_required(synthetic_root, tmp_path, capsys):
     assert code == 2 and "one of the arguments --auto --labels is required" in err
 
 
+def test_detect_goes_with_auto_only(synthetic_root, labels, tmp_path):
+    code, out, err = enrol_cli(synthetic_root / "video", "-o", tmp_path / "m.fcm", "--labels", labels,
+                               "--detect", "sample")
+    assert code == 2 and out == "" and err.count("\n") == 1
+    assert "--detect goes with --auto" in err and not (tmp_path / "m.fcm").exists()
+
+
 # --------------------------------------------------------------------------- real data
 
 

@@ -56,7 +56,7 @@ SUBSYSTEM_ERRORS = {
     "facecast.speech.timing": {"TimingError": ("errors.FacecastError", "ValueError")},
     "facecast.perceptual.movies": {"PerceptualError": ("errors.FacecastError", "ValueError")},
     "facecast.perceptual.store": {"StoreError": ("facecast.perceptual.movies:PerceptualError",)},
-    "facecast.cli.speech": {"UsageError": ("errors.FacecastError", "ValueError")},
+    "facecast.cli.args": {"UsageError": ("errors.FacecastError", "ValueError")},
     "facecast.plugins.degradations": {"DegradationError": ("errors.FacecastError", "ValueError")},
     # A warning category, not an error: the one exception class outside the tree.
     "facecast.plugins.registry": {"PluginWarning": ("UserWarning",)},
