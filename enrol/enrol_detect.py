@@ -11,24 +11,44 @@ held-out frames their points.
 
 Each recording's landmarks and scores are kept in ``WORK/detected/<clip>.npy`` and
 ``<clip>.scores.npy`` (``enrol.recording_cache``), keyed by the detector's version; the
-held-out tail is not searched (NaN there).
+held-out tail is not searched (NaN there). With a Dask client each recording still to
+do is a task (``model.engine.in_order``), as tracking's are.
 """
 
 from __future__ import annotations
 
+import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from facecast.enrol.enrol_inputs import Recording
 from facecast.enrol.recording_cache import RecordingCache
+from facecast.model.engine import in_order
 
 Detections = dict[str, tuple[np.ndarray, np.ndarray]]     # clip -> (landmarks, scores)
 
 
+@dataclass(frozen=True)
+class DetectJob:
+    """One recording's training frames to search (a Dask task, or a call here)."""
+
+    video: Path
+    train: int
+    progress: bool
+
+
+def detect_recording(job: DetectJob, detect_clip) -> list[np.ndarray]:
+    """[landmarks (frames, 68, 2), scores (frames,)] float32 of one recording's training frames."""
+    points, scores = detect_clip(job.video, frames=range(job.train), progress=job.progress)
+    return [np.asarray(points, np.float32), np.asarray(scores, np.float32)]
+
+
 def detect_recordings(recordings: list[Recording], folder: Path, detect_clip=None,
-                      progress: bool = True) -> Detections:
+                      progress: bool = True, client=None) -> Detections:
     """The detector's (landmarks (frames, 68, 2), scores (frames,)) float32 of every
-    training frame of each recording with one, NaN where no face (and in the held-out tail)."""
+    training frame of each recording with one, NaN where no face (and in the held-out tail).
+    ``client``: a ``distributed.Client`` to run each recording still to do on, one task each."""
     if detect_clip is None:
         from facecast.enrol import detect  # dlib: the facecast[landmarks] extra
         detect_clip, version = detect.detect_clip, detect.detector_version()
@@ -36,15 +56,20 @@ def detect_recordings(recordings: list[Recording], folder: Path, detect_clip=Non
         version = f"given {getattr(detect_clip, '__qualname__', 'detector')}"
     cache = RecordingCache(folder, {"detector": version, "frames": "training"},
                            {"": (68, 2), ".scores": ()})
+    wanted = [rec for rec in recordings if rec.train]
+    earlier = {rec.name: cache.get(rec) for rec in wanted}
+    todo = [rec for rec in wanted if earlier[rec.name] is None]
+    # Here each recording shows its own bar; on a cluster, a line per recording done.
+    jobs = [DetectJob(rec.video, rec.train, progress and client is None) for rec in todo]
+    detected = in_order(detect_recording, jobs, (detect_clip,), client)
     out: Detections = {}
-    for rec in recordings:
-        if not rec.train:
-            continue
-        kept = cache.get(rec)
+    for rec in wanted:
+        kept = earlier[rec.name]
         if kept is None:
-            points, scores = detect_clip(rec.video, frames=range(rec.train), progress=progress)
-            kept = [np.asarray(points, np.float32), np.asarray(scores, np.float32)]
+            kept = next(detected)
             cache.put(rec, kept)
+            if progress and client is not None:
+                print(f"facecast enrol: detected {rec.name} ({rec.train} frames)", file=sys.stderr)
         out[rec.name] = (kept[0], kept[1])
     return out
 

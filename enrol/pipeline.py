@@ -22,7 +22,8 @@ The steps, each reusing the function that does it elsewhere:
    beside it), and optionally a segment model (``OUTPUT`` with ``.mam`` before its suffix)
    and the codec model (``.codec``, ``model.compact``).
 
-With a Dask client (``--scheduler``) step 4 tracks each recording as a task and step 6's
+With a Dask client (``--scheduler``) step 2's detector (``detect="all"``) and step 4's
+tracking run each recording as a task, and step 6's
 builds run out of core on the cluster (``model.engine.DaskRunner``, their scratch textures in
 ``WORK``); the labelled model of step 3 is small and is built here.
 
@@ -33,6 +34,7 @@ compared with the video.
 
 from __future__ import annotations
 
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -345,7 +347,7 @@ def enrol(inputs, output, labels=None, auto: bool = False, work=None, segments: 
     sampled, detections = 0, {}
     if auto and detect == "all":
         _say(progress, "detecting the face on every frame of the training part")
-        detections = detect_recordings(recordings, work / "detected", detect_clip, progress)
+        detections = detect_recordings(recordings, work / "detected", detect_clip, progress, client)
         found = sampled_labels(detections, auto_frames or AUTO_FRAMES, min_confidence)
         sampled = sum(r.train for r in recordings)
     elif auto:
@@ -354,6 +356,8 @@ def enrol(inputs, output, labels=None, auto: bool = False, work=None, segments: 
                                          min_confidence, progress)
     if auto:
         if not found:
+            # Detections with no face in them are nothing worth resuming from.
+            shutil.rmtree(work / "detected", ignore_errors=True)
             raise CorpusError(f"a face was never found: the detector found none in the {sampled} "
                               f"frames it tried of {_videos(videos)}")
         write_labels(work / "auto-labels", found)

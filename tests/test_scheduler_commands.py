@@ -231,6 +231,29 @@ def test_enrol_tracks_the_same_landmarks_on_the_cluster(synthetic_root, labels, 
         assert there[field] == pytest.approx(here[field], abs=0.05), field
 
 
+def test_enrol_auto_runs_the_detector_on_each_recording_as_a_task(synthetic_root, on_cluster,
+                                                                  tmp_path, capsys, monkeypatch):
+    from test_enrol import fake_detector
+
+    truth = {c.name: read_landmarks(c) for c in open_corpus(synthetic_root).clips}
+    monkeypatch.setattr("facecast.enrol.detect.detect_clip", fake_detector(truth, noise=0.0))
+    monkeypatch.setattr("facecast.enrol.detect.detector_version", lambda: "fake 1")
+
+    def enrol(where, *more):
+        return cli_json(capsys, "enrol", synthetic_root / "video", "-o", tmp_path / where / "t.fcm",
+                        "--auto", "--auto-frames", 12, *more)
+
+    here = enrol("here")
+    there = enrol("there", "--scheduler", SPEC)
+    assert on_cluster.tasks("detect_recording") == 4
+    for sub in ("detected", "tracked", "train/landmarks"):
+        a = sorted((tmp_path / "here" / "t.work" / sub).glob("*.npy"))
+        b = sorted((tmp_path / "there" / "t.work" / sub).glob("*.npy"))
+        assert [p.name for p in a] == [p.name for p in b] and a, sub
+        assert all(np.array_equal(np.load(x), np.load(y), equal_nan=True) for x, y in zip(a, b)), sub
+    assert there["detected_training_frames"] == here["detected_training_frames"] == 108
+
+
 # --------------------------------------------------------------------------- without the extra
 
 
