@@ -77,7 +77,8 @@ def add_commands(sub) -> None:
     p.add_argument("--segments", default=None, metavar="NAME",
                    help="also build this segment model (mam), written as TALKER.NAME.fcm")
     p.add_argument("--compact", action="store_true",
-                   help="also write the codec model of the full model, TALKER.codec.fcm")
+                   help="also write the codec model of the full model, with a background plate, "
+                        "as TALKER.fcm.codec.fcm (where serve TALKER.fcm looks for it)")
     p.add_argument("--work", default=None,
                    help="working folder, kept for resuming and inspection (default TALKER.work)")
     p.add_argument("--variance", type=fraction, default=0.95,

@@ -20,7 +20,8 @@ The steps, each reusing the function that does it elsewhere:
    ``write_split_corpora`` says why); the tracked held-out frames as ``WORK/held-out``;
 6. the full model of ``WORK/train`` (``OUTPUT``, with the tracker's fitting appearance
    beside it), and optionally a segment model (``OUTPUT`` with ``.mam`` before its suffix)
-   and the codec model (``.codec``, ``model.compact``).
+   and the codec model (``OUTPUT.codec.fcm``, where ``serve OUTPUT`` looks for it;
+   ``model.compact``, with a background plate from a training frame).
 
 With a Dask client (``--scheduler``) step 2's detector (``detect="all"``) and step 4's
 tracking run each recording as a task, and step 6's
@@ -53,7 +54,7 @@ from facecast.enrol.enrol_inputs import (
 from facecast.enrol.enrol_track import TrackedRecording, track_recordings
 from facecast.enrol.labels import read_labels, write_labels
 from facecast.model.build import build_model
-from facecast.model.compact import save_compact
+from facecast.model.compact import codec_model_path, save_compact
 from facecast.model.modelio import save_model
 from facecast.track.aam import FittingModel
 from facecast.track.appearance import fitting_appearance, store_fitting_appearance
@@ -398,8 +399,10 @@ def enrol(inputs, output, labels=None, auto: bool = False, work=None, segments: 
         save_model(seg_model, segment_path)
         lap("segments")
     if compact:
-        codec_path = beside(output, "codec")
-        save_compact(full, codec_path)
+        codec_path = codec_model_path(output)     # where `serve OUTPUT` looks for it
+        # With the background plate of a training frame: a receiver draws the face into the
+        # talker's own surroundings instead of grey (model/plate.py).
+        save_compact(full, codec_path, plate_corpus=train_corpus)
         lap("compact")
 
     return Enrolment(

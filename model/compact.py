@@ -54,6 +54,7 @@ makes has no plate.
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
 
@@ -61,6 +62,14 @@ from facecast.model.combined import Model
 from facecast.model.modelfile import MAX_MODEL_BYTES, write_model_file
 from facecast.model.modelio import CODEC_CONTENT_VERSION, CODEC_FORMAT
 from facecast.errors import ModelError
+
+CODEC_SUFFIX = ".codec.fcm"            # MODEL.codec.fcm: the codec model kept beside MODEL
+
+
+def codec_model_path(model_path) -> Path:
+    """Where the codec model of ``model_path`` is kept: beside it, as ``MODEL.codec.fcm``
+    (``serve MODEL`` looks there; ``enrol --compact`` writes there)."""
+    return Path(f"{os.fspath(model_path)}{CODEC_SUFFIX}")
 
 def compact_arrays(model: Model, components: int | None = None, plate=None) -> tuple[dict, dict]:
     """(meta, arrays) of the codec model of ``model``, keeping its first ``components`` c,
@@ -133,8 +142,6 @@ def served_plate_corpus(model: Model, source):
     """The corpus to make ``model``'s plate from when serve streams ``source``: the source
     itself if it is a corpus folder holding every training clip of ``model`` with the content
     its ``clip_hashes`` record; else None (a parameter file, a camera, another corpus)."""
-    from pathlib import Path
-
     from facecast.corpus.reader import open_corpus
     from facecast.errors import CorpusError
     from facecast.model.clips import check_training_corpus

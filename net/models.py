@@ -40,6 +40,7 @@ import zmq
 
 from facecast.errors import ModelError, ModelFileError
 from facecast.files import atomic_path, read_regular
+from facecast.model.compact import CODEC_SUFFIX, codec_model_path
 from facecast.model.modelfile import MAX_MODEL_BYTES
 from facecast.net import wire
 from facecast.net.sockets import MAX_REPLY_FRAME, Curve, NetError, configure
@@ -59,9 +60,6 @@ STALE_PART_S = 3600.0                   # a temporary file left this long by a c
 
 _ID = re.compile(r"[0-9a-f]{32}\Z")
 _CACHED = re.compile(r"[0-9a-f]{32}\.fcm\Z")
-
-
-CODEC_SUFFIX = ".codec.fcm"            # MODEL.codec.fcm: the codec model kept beside MODEL
 
 
 class ModelFetchError(NetError):
@@ -427,11 +425,6 @@ class ServedModel:
             copy = Path(folder) / f"{self.model_id}.fcm"
             copy.write_bytes(self.data)
             return load_model(copy)
-
-
-def codec_model_path(model_path) -> Path:
-    """Where the codec model of ``model_path`` is kept: beside it, as ``MODEL.codec.fcm``."""
-    return Path(f"{os.fspath(model_path)}{CODEC_SUFFIX}")
 
 
 def served_model(model, model_path, full: bool = False, plate_source=None) -> ServedModel:

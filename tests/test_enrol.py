@@ -174,11 +174,17 @@ def test_the_segment_and_codec_models_are_written_beside_it(enrolled):
     result, model_path = enrolled
     mam, codec = load_model(result["segment_model"]), load_model(result["codec_model"])
     assert result["segment_model"] == str(model_path.with_name("talker.mam.fcm"))
-    assert result["codec_model"] == str(model_path.with_name("talker.codec.fcm"))
+    assert result["codec_model"] == str(model_path.with_name("talker.fcm.codec.fcm"))
     assert [s.name for s in mam.segments][:2] == ["mouth", "closed_mouth"]
     assert codec.meta["format"] == "facecast-codec-model"
     assert codec.meta["source_model_id"] == result["model_id"]
     assert result["codec_model_bytes"] == Path(result["codec_model"]).stat().st_size
+    # with a background plate of one of its own training frames
+    from facecast.model.plate import plate_of
+    from facecast.track.appearance import training_frames
+    plate, where = plate_of(codec), codec.meta["plate"]
+    assert plate is not None and plate.image.shape == (where["height"], where["width"], 3)
+    assert (where["clip"], where["frame"]) in training_frames(load_model(model_path))
 
 
 def test_a_second_run_resumes_and_retracks_only_a_changed_video(synthetic_root, labels, tmp_path,

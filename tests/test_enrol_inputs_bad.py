@@ -184,7 +184,7 @@ def assert_nothing_written(name: str, out: Path) -> None:
     if name == "landmarks":
         assert files_under(out / "corpus") == []
     elif name == "enrol":
-        for model in ("talker.fcm", "talker.fcm.aam.npz", "talker.mam.fcm", "talker.codec.fcm"):
+        for model in ("talker.fcm", "talker.fcm.aam.npz", "talker.mam.fcm", "talker.fcm.codec.fcm"):
             assert not (out / model).exists(), model
         # the work folder may keep its frame counts (a whole file, for the next run), no more
         assert set(files_under(out / "talker.work")) <= {"recordings.json"}, \
