@@ -189,6 +189,8 @@ def main() -> int:
             "scored_frames": len(rows),
             "template_nme_median": round(median([r["template_nme"] for r in rows]), 4),
             "predicted_nme_median": round(median([r["predicted_nme"] for r in have]), 4),
+            "predicted_nme_max": round(max(r["predicted_nme"] for r in have), 4),
+            "predicted_within_003": sum(r["predicted_nme"] <= 0.03 for r in have),
             "predicted_nme_median_first5": round(median([r["predicted_nme"] for r in have[:5]]), 4),
             "template_nme_median_first5": round(median([r["template_nme"] for r in rows[:5]]), 4),
             "predicted_better": sum(r["predicted_nme"] < r["template_nme"] for r in have),
