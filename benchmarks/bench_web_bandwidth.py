@@ -15,7 +15,9 @@ One run, on 127.0.0.1:
    against the stream's own rate (serve's ``kbps``: the stream file's, header included)
    and its packets' rate. Target: the WebSocket within 25 % of the stream's own rate.
    No sound by default (``--no-audio``); with ``--audio`` the clip's sound (16 kbit/s
-   Opus) goes too, is reported apart (``audio_kbps``), and the target compares the rest.
+   Opus) goes too, is reported apart (``audio_kbps``), and the target compares the rest; the
+   page plays it (``?sound=1``) and reports it (``sound``: packets decoded, played, late;
+   ``av_sync_ms_*``: each frame drawn against the time its sound was scheduled for).
 2. The page's figures at the end of those seconds: frames drawn a second; latency from
    each frame's ready time at the publisher to its message's arrival (``transit_ms``) and
    to the frame drawn (``latency_ms``: the jitter buffer, 3 frames plus the publisher's
@@ -83,17 +85,20 @@ def stop(proc: subprocess.Popen) -> str:
     return proc.stdout.read().decode(errors="replace") if proc.stdout else ""
 
 
-def page_phase(url: str, seconds: float, timing_seconds: float) -> dict:
+def page_phase(url: str, seconds: float, timing_seconds: float, sound: bool = False) -> dict:
     """The page as a viewer opens it for ``seconds`` (from the moment it plays: the model's
     download and load left out, the percentiles started afresh), then with ``timing=1``
     (each frame waits for the GPU) for ``timing_seconds``: the whole cost of a frame."""
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        # With --audio the page plays the sound (?sound=1; the flag stands for a viewer's click).
+        browser = p.chromium.launch(executable_path=CHROMIUM,
+                                    args=ARGS + (["--autoplay-policy=no-user-gesture-required"] if sound else []))
         errors = []
         out = {}
-        for phase, query, length in (("view", "", seconds), ("timing", "?timing=1", timing_seconds)):
+        view = "?sound=1" if sound else ""
+        for phase, query, length in (("view", view, seconds), ("timing", "?timing=1", timing_seconds)):
             page = browser.new_page()
             page.on("pageerror", lambda e: errors.append(str(e)))
             page.goto(url + query)
@@ -169,7 +174,7 @@ def main() -> int:
                          work / "serve.stderr", r'(\{"bound".*"page": "http://127\.0\.0\.1:\d+/"[^\n]*\})')
         started = json.loads(m.group(1))
         try:
-            shown = page_phase(started["page"], args.seconds, args.timing_seconds)
+            shown = page_phase(started["page"], args.seconds, args.timing_seconds, args.audio)
             mjpeg = mjpeg_phase(started["bound"], args.mjpeg_seconds, work)
         finally:
             out = stop(serve)
@@ -216,6 +221,14 @@ def main() -> int:
             "decode_ms_p50": last["decode_ms_p50"], "decode_ms_p99": last["decode_ms_p99"],
             "frame_ms_cpu_p50": last["frame_ms_p50"], "frame_ms_cpu_p99": last["frame_ms_p99"],
         },
+        # --audio: the page's sound, each 20 ms packet scheduled at the display clock's time for
+        # it; av_sync: a frame drawn against the instant its sound was scheduled (the audio
+        # device's own output latency is not in it).
+        "sound": {k: (last.get(k, 0) - first.get(k, 0)) if k.startswith("audio_") and k != "audio_kbps"
+                  else last.get(k)
+                  for k in ("sound", "audio_packets_in", "audio_decoded", "audio_played", "audio_started_late", "audio_late",
+                            "audio_overflow", "audio_decode_errors", "av_sync_ms_p50", "av_sync_ms_p99",
+                            "av_sync_ms_max")} if args.audio else None,
         "frame_budget": {
             "budget_ms": round(1000 / 25, 1), "seconds": round(timing["seconds"], 1),
             "fps": round((t_last["frames"] - timing["first"]["frames"]) / timing["seconds"], 2),

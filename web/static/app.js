@@ -7,7 +7,9 @@
 // lost_packets, concealed_frames, latency_ms_p50/p99, renderer, dropped_messages, ...),
 // rewritten every STATS_MS; window.facecastPage.stats() returns the same object.
 // Query parameters: interp=NAME, scale=N, jitter=FRAMES (the Python player's --jitter),
-// timing=1 (frame_ms includes waiting for the GPU: for benchmarks).
+// timing=1 (frame_ms includes waiting for the GPU: for benchmarks), sound=1 (play the
+// stream's sound from the start where the browser lets a page do so unasked; else the
+// "sound" button).
 //
 // Hostile input never stops the page: a message that fails a check is dropped and
 // counted (dropped_messages), a model that fails its checks is refused (model_error) and
@@ -18,6 +20,7 @@ import { readModelFile, decoderModel, MAX_MODEL_BYTES } from './modelfile.js';
 import { faceModelOf, posedLandmarks } from './facemodel.js';
 import { createRenderer } from './render_gl.js';
 import { interpolators } from './interpolate.js';
+import { Sound } from './sound.js';
 
 const STATS_MS = 250;
 const RATE_WINDOW_S = 5;            // bit rates over the last 5 s
@@ -62,14 +65,21 @@ const page = {
   frameMs: [],                      // render time of a frame
   decodeMs: [],                     // receiver.handle time of a message that gave frames
   rateSnapshots: [],                // [t, packet_bytes, wire_bytes, audio_bytes]
+  avSync: [],                       // a frame drawn minus its sound's scheduled time, ms
   startedAt: nowS(),
   interp: 'linear',
   scale: 2,
   jitterFrames: 3,
 };
 
-const rx = new StreamReceiver({ wantModel: (id) => getModel(id), wallMs });
 const timeline = new Timeline(interpolators.linear, { support: 1 });
+const sound = new Sound({
+  timeAt: (s) => timeline.timeAt(s),
+  rate: () => (rx.header ? rx.header.rateNum / rx.header.rateDen : null),
+  now: nowS,
+});
+const rx = new StreamReceiver({ wantModel: (id) => getModel(id), wallMs,
+  onAudio: (session, audio) => sound.push(session, audio) });
 
 // ---------------------------------------------------------------- the WebSocket
 
@@ -320,6 +330,7 @@ function syncTimeline() {
 function tick() {
   try {
     syncTimeline();
+    sound.pump();
     const now = nowS();
     const due = timeline.dueTime();
     if (due === null || due > now) return;
@@ -337,6 +348,8 @@ function tick() {
       keep(page.latencies, wallMs() - sample.newestReadyMs);
     }
     draw(sample);
+    const heard = sound.scheduledAt(sample.streamTime);
+    if (heard !== null) keep(page.avSync, (nowS() - heard) * 1000);
     page.frames += 1;
     page.drawnAt.push(now);
   } catch (err) {
@@ -420,6 +433,11 @@ export function stats() {
     dropped_messages: s.dropped_messages,
     audio_messages: s.audio_messages,
     audio_bytes: s.audio_bytes,
+    sound: sound.state,
+    ...sound.stats,
+    av_sync_ms_p50: round(percentile(page.avSync.map(Math.abs), 50)),
+    av_sync_ms_p99: round(percentile(page.avSync.map(Math.abs), 99)),
+    av_sync_ms_max: page.avSync.length ? round(Math.max(...page.avSync.map(Math.abs))) : null,
     malformed: s.malformed,
     text_messages: s.text_messages,
     messages: s.messages,
@@ -453,7 +471,10 @@ function showStats() {
   $('state').textContent = s.state;
   $('bitrate').textContent = `${s.kbps.toFixed(2)} kbit/s`;
   $('wirerate').textContent = `${s.wire_kbps.toFixed(2)} kbit/s`
-    + (s.audio_kbps > 0 ? ` (sound ${s.audio_kbps.toFixed(1)}, not played here)` : '');
+    + (s.audio_kbps > 0 ? ` (sound ${s.audio_kbps.toFixed(1)})` : '');
+  const button = $('sound');
+  button.textContent = s.sound === 'unsupported' ? 'no sound here (WebCodecs)' : `sound ${s.sound}`;
+  button.disabled = s.sound === 'unsupported';
   $('fps').textContent = s.fps.toFixed(1);
   $('latency').textContent = s.latency_ms_p50 === null ? '–' : `${s.latency_ms_p50.toFixed(0)} ms (p99 ${s.latency_ms_p99.toFixed(0)})`;
   $('lost').textContent = String(s.lost_packets);
@@ -507,6 +528,10 @@ function start() {
   }
   interp.addEventListener('change', () => setInterp(interp.value));
   $('scale').addEventListener('change', () => setScale($('scale').value));
+  // The sound starts on a click (browsers let a page play only after one), or at once with
+  // ?sound=1 where the browser allows it.
+  $('sound').addEventListener('click', () => (sound.state === 'on' ? sound.disable() : sound.enable()));
+  if (params.get('sound') === '1') sound.enable();
   setInterp(params.get('interp') || 'linear');
   setScale(params.get('scale') || 2);
   const jitter = Number(params.get('jitter'));
@@ -517,7 +542,7 @@ function start() {
   window.facecastPage = {
     stats,
     resetMeasurements() {
-      for (const ring of [page.latencies, page.transit, page.frameMs, page.decodeMs]) ring.length = 0;
+      for (const ring of [page.latencies, page.transit, page.frameMs, page.decodeMs, page.avSync]) ring.length = 0;
     },
   };
   connect();

@@ -24,6 +24,7 @@
 // `wallMs()` the wall clock against which the 16-bit send times are unwrapped.
 
 import { parseMessage, WireError } from './wire.js';
+import { parseAudio } from './sound.js';
 import { Decoder, parseStreamHeader, BitstreamError } from './bitstream.js';
 
 export const COUNTER_MOD = 65536;
@@ -39,7 +40,9 @@ const sameBytes = (a, b) => a !== null && b !== null && a.length === b.length &&
 const ptsNumber = (pts) => (typeof pts === 'bigint' ? Number(pts) : pts);
 
 export class StreamReceiver {
-  constructor({ wantModel = () => {}, wallMs = () => performance.timeOrigin + performance.now() } = {}) {
+  constructor({ wantModel = () => {}, wallMs = () => performance.timeOrigin + performance.now(),
+    onAudio = null } = {}) {
+    this.onAudio = onAudio;           // (session, parsed AUDIO message): the page's sound
     this.wantModel = wantModel;
     this.wallMs = wallMs;
     this.models = new Map();          // id -> decoder model ({combinedVariances, ...})
@@ -98,20 +101,28 @@ export class StreamReceiver {
     }
   }
 
-  handleMessage(bytes, arrivalS) {
-    let msg;
+  /** `parse(bytes)`, or null with the message counted as malformed and dropped. */
+  parsed(parse, bytes) {
     try {
-      msg = parseMessage(bytes, { nowMs: Math.round(this.wallMs()) });
+      return parse(bytes);
     } catch (err) {
       if (!(err instanceof WireError)) throw err;
       this.stats.malformed += 1;
       this.stats.dropped_messages += 1;
       this.lastError = err.message;
-      return [];
+      return null;
     }
-    if (msg.kind === 'audio') {                 // the stream's sound: not played by this page
+  }
+
+  handleMessage(bytes, arrivalS) {
+    const msg = this.parsed((b) => parseMessage(b, { nowMs: Math.round(this.wallMs()) }), bytes);
+    if (msg === null) return [];
+    if (msg.kind === 'audio') {                 // the stream's sound: sound.js plays it
       this.stats.audio_messages += 1;
       this.stats.audio_bytes += bytes.length;
+      const audio = this.parsed(parseAudio, bytes);
+      if (audio === null) return [];
+      if (this.onAudio && this.session !== null) this.onAudio(this.session, audio);
       return [];
     }
     if ((msg.kind === 'header' || msg.kind === 'end') && msg.session !== this.session) this.newSession(msg.session);
@@ -349,6 +360,13 @@ export class Timeline {
       const horizon = this.streamTime(this.nextIndex) - this.keep;
       for (const p of [...this.frames.keys()]) if (p < horizon) this.frames.delete(p);
     }
+  }
+
+  /** The page-clock time (s) the display shows stream time `s`; null before any frame. */
+  timeAt(s) {
+    if (this.anchor === null) return null;
+    const { arrival, p0 } = this.anchor;
+    return arrival + this.delay + (s - p0) / this.rate;
   }
 
   streamTime(k) {

@@ -112,7 +112,7 @@ function describe(value) {
 }
 
 /** (value, position after it) of the LEB128 number at `pos`, at most `maxBytes` long. */
-function readLeb128(bytes, pos, maxBytes, name) {
+export function readLeb128(bytes, pos, maxBytes, name) {
   let value = 0;
   let scale = 1;
   for (let k = 0; k < maxBytes; k++) {
