@@ -21,44 +21,18 @@ import os
 import struct
 import subprocess
 import sys
-import threading
 import time
-from functools import partial
-from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from typing import ClassVar
 
 from _common import CORPUS, OUT, ROOT, median, need_corpus
 
-STATIC = ROOT / "web" / "static"
+sys.path.insert(0, str(ROOT / "tests"))
+from page_server import PageServer  # noqa: E402   (the tests' loopback server for web/static)
+
 CHROMIUM = Path("/usr/bin/chromium")
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-component-update", "--disable-sync", "--no-first-run"]
 DEFAULT_MODEL = OUT / "wire-m100-codec.fcm"
-
-
-class _Static(SimpleHTTPRequestHandler):
-    """web/static/* at /static/*; / is a blank page to run the modules in."""
-
-    extensions_map: ClassVar[dict[str, str]] = {".js": "text/javascript", "": "application/octet-stream"}
-
-    def translate_path(self, path):
-        name = path.split("?", 1)[0].removeprefix("/static/")
-        return str(STATIC / name) if "/" not in name and ".." not in name else str(STATIC / "missing")
-
-    def do_GET(self):
-        if self.path == "/":
-            body = b"<!doctype html><meta charset=utf-8><title>bench</title>"
-            self.send_response(200)
-            self.send_header("Content-Type", "text/html")
-            self.send_header("Content-Length", str(len(body)))
-            self.end_headers()
-            self.wfile.write(body)
-            return
-        super().do_GET()
-
-    def log_message(self, *args):
-        pass
 
 
 # In the page: split the file, decode it `passes` times (a fresh decoder each), time each run.
@@ -149,19 +123,17 @@ def main(argv=None) -> int:
     js_model = {"modelId": model.model_id, "combinedVariances": [float(v) for v in model.combined_variances],
                 "segmentVariances": [[float(v) for v in s] for s in (getattr(model, "segment_variances", None) or ())]}
 
-    server = ThreadingHTTPServer(("127.0.0.1", 0), partial(_Static, directory=str(STATIC)))
-    threading.Thread(target=server.serve_forever, daemon=True).start()
+    server = PageServer()
     try:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=ARGS)
             page = browser.new_page()
-            page.goto(f"http://127.0.0.1:{server.server_port}/")
+            page.goto(server.url)
             js = page.evaluate(JS, [stream.read_bytes().hex(), js_model, args.passes, args.runs])
             version = browser.version
             browser.close()
     finally:
-        server.shutdown()
-        server.server_close()
+        server.close()
     py_times, py_decoded = python_decode(header, packets, model, args.python_passes, args.runs)
 
     n_packets, n_frames = len(packets), len(py_decoded)

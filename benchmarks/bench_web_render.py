@@ -26,18 +26,18 @@ from __future__ import annotations
 
 import argparse
 import base64
-import http.server
 import json
 import platform
+import sys
 import tempfile
-import threading
 from pathlib import Path
-from typing import ClassVar
 
 import numpy as np
 from _common import CORPUS, ROOT, median, need_corpus
 
-STATIC = ROOT / "web" / "static"
+sys.path.insert(0, str(ROOT / "tests"))
+from page_server import PageServer  # noqa: E402   (the tests' loopback server for web/static)
+
 CHROMIUM = Path("/usr/bin/chromium")
 ARGS = ["--no-sandbox", "--disable-background-networking", "--disable-component-update",
         "--disable-sync", "--no-first-run", "--use-gl=angle", "--use-angle=swiftshader",
@@ -90,33 +90,6 @@ PIXELS_JS = """async ([frames, width, height, kind]) => {
     return btoa(s);
   });
 }"""
-
-
-class _Handler(http.server.SimpleHTTPRequestHandler):
-    files: ClassVar[dict[str, bytes]] = {}
-    extensions_map: ClassVar[dict] = {**http.server.SimpleHTTPRequestHandler.extensions_map, ".js": "text/javascript"}
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, directory=str(STATIC), **kwargs)
-
-    def log_message(self, *args):
-        pass
-
-    def do_GET(self):
-        if self.path.startswith("/files/") and self.path[7:] in self.files:
-            data, kind = self.files[self.path[7:]], "application/octet-stream"
-        elif self.path == "/":
-            data, kind = b"<!doctype html><meta charset=utf-8><title>bench</title><body></body>", "text/html"
-        elif self.path.startswith("/static/"):
-            self.path = self.path[len("/static"):]
-            return super().do_GET()
-        else:
-            return self.send_error(404)
-        self.send_response(200)
-        self.send_header("Content-Type", kind)
-        self.send_header("Content-Length", str(len(data)))
-        self.end_headers()
-        self.wfile.write(data)
 
 
 def psnr(a, b, mask) -> float:
@@ -217,9 +190,7 @@ def main() -> None:
     all_frames = [f for _, _, frames in clips for f in frames]
 
     files = {"model.fcm": (tmp / "codec.fcm").read_bytes()}
-    handler = type("Handler", (_Handler,), {"files": files})
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
+    server = PageServer(files=files)
     result = {"benchmark": "web_render", "model": "synthetic" if args.synthetic else args.model,
               "segments": [s.name for s in getattr(model, "segments", ())],
               "frames_with_open_segments": sum(any(w is not None for w in f.segments) for f in all_frames),
@@ -232,7 +203,7 @@ def main() -> None:
             browser = p.chromium.launch(executable_path=str(CHROMIUM), args=ARGS)
             page = browser.new_page()
             page.set_default_timeout(600_000)
-            page.goto(f"http://127.0.0.1:{server.server_address[1]}/")
+            page.goto(server.url)
             result["renderer_info"] = page.evaluate("""() => { const g = document.createElement('canvas').getContext('webgl2');
               const d = g && g.getExtension('WEBGL_debug_renderer_info');
               return g ? (d ? g.getParameter(d.UNMASKED_RENDERER_WEBGL) : 'webgl2') : null; }""")
@@ -272,8 +243,7 @@ def main() -> None:
             result["face_psnr_vs_python"] = quality
             browser.close()
     finally:
-        server.shutdown()
-        server.server_close()
+        server.close()
     print(json.dumps(result, indent=2))
 
 

@@ -23,13 +23,10 @@ import json
 import random
 import re
 import struct
-import threading
-from functools import partial
-from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from typing import ClassVar
 
 import pytest
+from page_server import PageServer
 from facecast.codec.bitstream import Decoder, Packet, parse_header, split_stream
 from facecast.net import wire
 from facecast.net.batch import Batcher, timed_messages
@@ -37,7 +34,6 @@ from facecast.net.batch import Batcher, timed_messages
 from facecast.errors import BitstreamError
 
 ROOT = Path(__file__).resolve().parents[1]
-STATIC = ROOT / "web" / "static"
 VECTORS = ROOT / "spec" / "vectors"
 CHROMIUM = Path("/usr/bin/chromium")
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -49,41 +45,10 @@ FUZZ_SAMPLE = 2_000          # of them replayed through the Python decoder
 # ---------------------------------------------------------------- the page
 
 
-class _Handler(SimpleHTTPRequestHandler):
-    """/static/* from web/static, /vectors/* from spec/vectors, / a blank page."""
-
-    extensions_map: ClassVar[dict[str, str]] = {".js": "text/javascript", ".json": "application/json", "": "application/octet-stream"}
-
-    def translate_path(self, path):
-        path = path.split("?", 1)[0]
-        for prefix, folder in (("/static/", STATIC), ("/vectors/", VECTORS)):
-            if path.startswith(prefix) and "/" not in path[len(prefix):] and ".." not in path:
-                return str(folder / path[len(prefix):])
-        return str(ROOT / "nonexistent")
-
-    def do_GET(self):
-        if self.path == "/":
-            body = b"<!doctype html><meta charset=utf-8><title>facecast decoder tests</title>"
-            self.send_response(200)
-            self.send_header("Content-Type", "text/html")
-            self.send_header("Content-Length", str(len(body)))
-            self.end_headers()
-            self.wfile.write(body)
-            return
-        super().do_GET()
-
-    def log_message(self, *args):
-        pass
-
-
 @pytest.fixture(scope="module")
 def base_url():
-    server = ThreadingHTTPServer(("127.0.0.1", 0), partial(_Handler, directory=str(STATIC)))
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    yield f"http://127.0.0.1:{server.server_port}"
-    server.shutdown()
-    server.server_close()
+    with PageServer(folders={"vectors": VECTORS}) as server:
+        yield server.url.rstrip("/")
 
 
 # Helpers the tests call in the page: hex in, plain JSON-able records out.

@@ -13,15 +13,13 @@ from __future__ import annotations
 
 import base64
 import functools
-import http.server
-import threading
 from dataclasses import replace
 from pathlib import Path
-from typing import ClassVar
 
 import numpy as np
 import pytest
 from conftest import GRID_ROOT
+from page_server import PageServer
 from facecast.model.clips import clip_params
 from facecast.model.compact import compact_arrays
 from facecast.model.modelfile import write_model_file
@@ -32,7 +30,6 @@ from facecast.player.renderers import face_mask, padded_c, renderers
 
 from facecast.params import FrameParams
 
-STATIC = Path(__file__).resolve().parents[1] / "web" / "static"
 CHROMIUM = Path("/usr/bin/chromium")
 ARGS = ["--no-sandbox", "--disable-background-networking", "--disable-component-update",
         "--disable-sync", "--no-first-run", "--use-gl=angle", "--use-angle=swiftshader",
@@ -52,55 +49,14 @@ def browser_available():
     pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
 
 
-class _Handler(http.server.SimpleHTTPRequestHandler):
-    """web/static at /static/, the test's files at /files/<name>, an empty page at /."""
-
-    files: ClassVar[dict[str, bytes]] = {}
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, directory=str(STATIC), **kwargs)
-
-    def log_message(self, *args):
-        pass
-
-    def do_GET(self):
-        if self.path.startswith("/files/"):
-            data = self.files.get(self.path[len("/files/"):])
-            if data is None:
-                self.send_error(404)
-                return
-            self._send(data, "application/octet-stream")
-        elif self.path == "/":
-            self._send(b"<!doctype html><meta charset=utf-8><title>render test</title><body></body>",
-                       "text/html")
-        elif self.path.startswith("/static/"):
-            self.path = self.path[len("/static"):]
-            super().do_GET()
-        else:
-            self.send_error(404)
-
-    def _send(self, data: bytes, kind: str):
-        self.send_response(200)
-        self.send_header("Content-Type", kind)
-        self.send_header("Content-Length", str(len(data)))
-        self.end_headers()
-        self.wfile.write(data)
-
-
-_Handler.extensions_map = {**http.server.SimpleHTTPRequestHandler.extensions_map, ".js": "text/javascript"}
-
-
 @pytest.fixture(scope="module")
 def page():
     """A page of the local server in headless Chromium (software GL); files to fetch go in
     ``page.files``."""
     from playwright.sync_api import sync_playwright
 
-    files: ClassVar[dict[str, bytes]] = {}
-    handler = type("Handler", (_Handler,), {"files": files})
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
+    files: dict[str, bytes] = {}
+    server = PageServer(files=files)
     try:
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=str(CHROMIUM), args=ARGS)
@@ -108,14 +64,13 @@ def page():
             pg.set_default_timeout(120_000)
             errors = []
             pg.on("pageerror", lambda e: errors.append(str(e)))
-            pg.goto(f"http://127.0.0.1:{server.server_address[1]}/")
+            pg.goto(server.url)
             pg.files = files
             yield pg
             assert not errors, errors
             browser.close()
     finally:
-        server.shutdown()
-        server.server_close()
+        server.close()
 
 
 RENDER_JS = """async ([name, frames, width, height, force2d]) => {
